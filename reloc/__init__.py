@@ -1,0 +1,1 @@
+"""reloc: relocalization against trained Gaussian-splat submaps."""
