@@ -12,8 +12,13 @@ $(STAMP): pyproject.toml scripts/setup_env.sh
 
 setup: $(STAMP)
 
-# The main job: the most complete pipeline that exists so far.
+DEMO_OUT ?= outputs/demo
+
+# The main job, the most complete pipeline that exists so far: the `small` benchmark world
+# (reused when it is already there), loaded through nerfstudio, and a rasterizer speed check.
 demo: $(STAMP)
+	@test -f $(DEMO_OUT)/world/manifest.json || $(VENV)/bin/reloc-synth small --out $(DEMO_OUT)/world
+	$(VENV)/bin/reloc-validate $(DEMO_OUT)/world
 	$(PY) -m benchmarks.raster_cpu_speed --repeats 5
 
 # pytest exits 5 when it collects nothing: that is a broken suite, not a pass.

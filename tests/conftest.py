@@ -15,3 +15,15 @@ import torch  # noqa: E402
 def _seed():
     torch.manual_seed(0)
     np.random.seed(0)
+
+
+@pytest.fixture(scope="session")
+def tiny_world(tmp_path_factory):
+    """A `tiny` world, generated once per test session through the real console entry point."""
+    import subprocess
+    import sys
+
+    out = tmp_path_factory.mktemp("worlds") / "tiny"
+    subprocess.run([sys.executable, "-m", "reloc.cli.synth", "tiny", "--out", str(out)], check=True,
+                   capture_output=True)  # fmt: skip
+    return out

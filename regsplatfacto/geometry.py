@@ -1,0 +1,79 @@
+"""Camera-frame conventions and pose helpers, with the convention in every name.
+
+- OpenCV camera (`_cv`): x right, y down, z forward (gsplat, COLMAP, open3d ray casting).
+- OpenGL camera (`_gl`): x right, y up, looks along -z (nerfstudio, Blender).
+- `c2w` maps camera coordinates to world (or submap) coordinates; `w2c` is its inverse.
+The world frame itself never changes between the two conventions.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+# Right-multiplying a c2w by this flips the camera's y and z axes: OpenCV <-> OpenGL (self-inverse).
+CV_GL_FLIP = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def c2w_gl_from_cv(c2w_cv: np.ndarray) -> np.ndarray:
+    """`[..., 4, 4]` camera-to-world, OpenCV camera axes → OpenGL camera axes."""
+    return c2w_cv @ CV_GL_FLIP
+
+
+def c2w_cv_from_gl(c2w_gl: np.ndarray) -> np.ndarray:
+    """`[..., 4, 4]` camera-to-world, OpenGL camera axes → OpenCV camera axes."""
+    return c2w_gl @ CV_GL_FLIP
+
+
+def invert_rigid(T: np.ndarray) -> np.ndarray:
+    """Inverse of rigid transforms `[..., 4, 4]` (rotation transposed, no general matrix inverse)."""
+    R, t = T[..., :3, :3], T[..., :3, 3]
+    out = np.zeros_like(T)
+    out[..., :3, :3] = np.swapaxes(R, -1, -2)
+    out[..., :3, 3] = -np.einsum("...ji,...j->...i", R, t)
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def rigid(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """4x4 transform from a rotation `[3, 3]` and translation `[3]`."""
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
+def rotation_error(R: np.ndarray, tol: float = 1e-4) -> str | None:
+    """Why `R [3, 3]` is not a rotation (non-finite, not orthonormal within `tol`, or a
+    reflection), or None when it is one."""
+    if not np.all(np.isfinite(R)):
+        return "has non-finite entries"
+    dev = float(np.abs(R.T @ R - np.eye(3)).max())
+    if dev > tol:
+        return f"is not orthonormal (max |R^T R - I| = {dev:.2e} > {tol:.0e})"
+    if np.linalg.det(R) < 0:
+        return "is a reflection (det = -1)"
+    return None
+
+
+def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
+    """Geodesic angle in degrees between rotations `[..., 3, 3]` (the angle of R_a^T R_b)."""
+    R = np.einsum("...ji,...jk->...ik", R_a, R_b)
+    # arccos of the trace loses precision at small angles; use atan2 of (sin, cos) instead.
+    cos = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
+    axis = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    sin = np.linalg.norm(axis, axis=-1) / 2.0
+    return np.degrees(np.arctan2(sin, cos))
+
+
+def yaw_pitch_roll_matrix(yaw: float, pitch: float, roll: float) -> np.ndarray:
+    """Body-to-world rotation of a z-up body with x forward, y left: yaw about z, then pitch about
+    the body's y (positive pitches the nose down), then roll about x (radians)."""
+    cy, sy, cp, sp, cr, sr = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
+    Rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+    Ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+    Rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    return Rz @ Ry @ Rx
+
+
+# Body (x forward, y left, z up) → OpenCV camera looking along the body's x: the camera's
+# z (forward) = body x, camera x (right) = -body y, camera y (down) = -body z.
+R_BODY_CAM_CV = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])

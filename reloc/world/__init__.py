@@ -1,0 +1,1 @@
+"""The synthetic planetary-analog benchmark world generator (`reloc-synth`), stage by stage."""
