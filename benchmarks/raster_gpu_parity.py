@@ -63,6 +63,32 @@ def _clamped_pixels(scene, mode) -> torch.Tensor:
     return mask.reshape(scene["height"], scene["width"])
 
 
+def _explain_outliers(scene, mode, out_g, out_t, alpha_g, alpha_t, tol=1e-3, max_pixels=8) -> list[dict]:
+    """For pixels whose colours differ by more than `tol`, the decisions that could flip between
+    the two implementations: Gaussians whose alpha at the pixel is within 2 % of the 1/255 cut,
+    and the transmittance there (the 1e-4 early stop)."""
+    err = (out_g[0, ..., :3] - out_t[0, ..., :3]).abs().amax(-1)
+    rows, cols = torch.nonzero(err > tol, as_tuple=True)
+    if not len(rows):
+        return []
+    with torch.no_grad():
+        proj = project_gaussians(
+            scene["means"], scene["quats"], scene["scales"], scene["viewmats"], scene["Ks"], scene["width"],
+            scene["height"], calc_compensations=mode == "antialiased",
+        )  # fmt: skip
+        opac = scene["opacities"] * (proj.compensations[0] if proj.compensations is not None else 1.0)
+        report = []
+        for i, j in zip(rows[:max_pixels].tolist(), cols[:max_pixels].tolist()):
+            d = proj.means2d[0] - torch.tensor([j + 0.5, i + 0.5], device=opac.device)
+            a, b, c = proj.conics[0].unbind(-1)
+            sigma = 0.5 * (a * d[:, 0] ** 2 + c * d[:, 1] ** 2) + b * d[:, 0] * d[:, 1]
+            alpha = torch.clamp_max(opac * torch.exp(-sigma), ALPHA_MAX) * (proj.radii[0] > 0)
+            near_cut = ((alpha > (1 / 255) * 0.98) & (alpha < (1 / 255) * 1.02)).sum()
+            report.append({"pixel": [i, j], "rgb_abs_diff": float(err[i, j]), "alphas_within_2pct_of_cut": int(near_cut),
+                           "alpha_gsplat": float(alpha_g[0, i, j, 0]), "alpha_torch": float(alpha_t[0, i, j, 0])})  # fmt: skip
+    return report
+
+
 def _time(fn, repeats=20) -> float:
     for _ in range(3):
         fn()
@@ -113,6 +139,7 @@ def run_case(n, width, height, footprint, mode, device="cuda") -> dict:
         "depth_max_abs_unclamped": float((og[0, ..., 3] - ot[0, ..., 3]).abs()[covered & free].max()),
         "gsplat_fwd_bwd_ms": results["gsplat_ms"], "torch_fwd_bwd_ms": results["torch_ms"],
         "grad_rel": {},
+        "outliers": _explain_outliers(scene, mode, og, ot, ag, at),
     }  # fmt: skip
     for k in grads["gsplat"]:
         g, t = grads["gsplat"][k], grads["torch"][k]

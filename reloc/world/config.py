@@ -80,7 +80,7 @@ PRESETS: dict[str, tuple[str, WorldConfig]] = {
         ),
     ),
     "s3li": (
-        "S3LI-like: 688x512 px (Etna intrinsics), a 1.5 km loop around the Maunga Whau cone, 38 submaps of 40 m",
+        "S3LI-like: 688x512 px (Etna intrinsics), a 1.5 km loop around the Maunga Whau cone, 37 submaps of 40 m",
         WorldConfig(
             crop=(-300.0, -300.0, 1460.0, 1200.0),
             grid=0.5,
