@@ -9,6 +9,7 @@ The world frame itself never changes between the two conventions.
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 # Right-multiplying a c2w by this flips the camera's y and z axes: OpenCV <-> OpenGL (self-inverse).
 CV_GL_FLIP = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -77,3 +78,15 @@ def yaw_pitch_roll_matrix(yaw: float, pitch: float, roll: float) -> np.ndarray:
 # Body (x forward, y left, z up) → OpenCV camera looking along the body's x: the camera's
 # z (forward) = body x, camera x (right) = -body y, camera y (down) = -body z.
 R_BODY_CAM_CV = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+def w2c_cv_from_c2w_gl(c2w_gl: torch.Tensor) -> torch.Tensor:
+    """`[C, 4, 4]` world-to-camera (OpenCV axes, gsplat's `viewmats`) from camera-to-world in OpenGL
+    axes `[C, 3, 4]` or `[C, 4, 4]` (nerfstudio's cameras), inverted analytically."""
+    R = c2w_gl[:, :3, :3] * torch.tensor([1.0, -1.0, -1.0], device=c2w_gl.device, dtype=c2w_gl.dtype)
+    t = c2w_gl[:, :3, 3:4]
+    out = torch.zeros(c2w_gl.shape[0], 4, 4, device=c2w_gl.device, dtype=c2w_gl.dtype)
+    out[:, :3, :3] = R.transpose(1, 2)
+    out[:, :3, 3:4] = -R.transpose(1, 2) @ t
+    out[:, 3, 3] = 1.0
+    return out

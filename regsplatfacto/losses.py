@@ -7,7 +7,6 @@ in the submap frame. Validity masks are boolean `[H, W, 1]`.
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 from scipy.spatial import cKDTree
 from torch import Tensor
@@ -68,17 +67,25 @@ class LidarCloud:
         return self.xyz.to(points.device)[torch.from_numpy(idx).to(points.device)]
 
 
-def chamfer_accuracy(points: Tensor, lidar: LidarCloud) -> Tensor:
-    """L_acc: mean distance from each rendered point `[M, 3]` to its nearest LiDAR point. The match
-    is fixed (KD-tree, no gradient); the distance is differentiable in `points`."""
+def _reduce(d: Tensor, reduction: str) -> Tensor:
+    if reduction == "mean":
+        return d.mean()
+    if reduction == "sum":
+        return d.sum()
+    raise ValueError(f"unknown reduction {reduction!r}; expected 'mean' or 'sum'")
+
+
+def chamfer_accuracy(points: Tensor, lidar: LidarCloud, reduction: str = "mean") -> Tensor:
+    """L_acc: distance from each rendered point `[M, 3]` to its nearest LiDAR point, averaged (or
+    summed). The match is fixed (KD-tree, no gradient); the distance is differentiable in `points`."""
     if len(points) == 0:
         return points.sum() * 0
-    return (points - lidar.nearest(points)).norm(dim=-1).mean()
+    return _reduce((points - lidar.nearest(points)).norm(dim=-1), reduction)
 
 
-def chamfer_completeness(lidar_points: Tensor, points: Tensor) -> Tensor:
-    """L_comp: mean distance from each LiDAR point `[K, 3]` to its nearest rendered point `[M, 3]`,
-    differentiable in `points` (the match is found without gradient)."""
+def chamfer_completeness(lidar_points: Tensor, points: Tensor, reduction: str = "mean") -> Tensor:
+    """L_comp: distance from each LiDAR point `[K, 3]` to its nearest rendered point `[M, 3]`,
+    averaged (or summed), differentiable in `points` (the match is found without gradient)."""
     if len(lidar_points) == 0 or len(points) == 0:
         return points.sum() * 0
     with torch.no_grad():
@@ -86,17 +93,19 @@ def chamfer_completeness(lidar_points: Tensor, points: Tensor) -> Tensor:
             idx = torch.cdist(lidar_points, points).argmin(dim=1)
         else:
             idx = torch.from_numpy(cKDTree(points.detach().numpy()).query(lidar_points.detach().numpy())[1])
-    return (lidar_points - points[idx]).norm(dim=-1).mean()
+    return _reduce((lidar_points - points[idx]).norm(dim=-1), reduction)
 
 
-def in_frustum(points: Tensor, w2c_cv: Tensor, K: Tensor, width: int, height: int, near: float = 0.1) -> Tensor:
-    """Boolean `[N]`: submap-frame points `[N, 3]` in front of the camera and inside its image."""
+def project(points: Tensor, w2c_cv: Tensor, K: Tensor, width: int, height: int, near: float = 0.1):
+    """`(inside [N] bool, pixel column [N], pixel row [N], z [N])` of submap-frame points `[N, 3]`:
+    inside = in front of the camera (z > near) and inside its image."""
     pc = points @ w2c_cv[:3, :3].T + w2c_cv[:3, 3]
     z = pc[:, 2]
     zs = z.clamp_min(1e-6)
     u = K[0, 0] * pc[:, 0] / zs + K[0, 2]
     v = K[1, 1] * pc[:, 1] / zs + K[1, 2]
-    return (z > near) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    inside = (z > near) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    return inside, u.long().clamp(0, width - 1), v.long().clamp(0, height - 1), z
 
 
 def chamfer_weight(step: int, start: int = 2000, end: int = 8000, final: float = 5e-5) -> float:

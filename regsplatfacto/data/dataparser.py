@@ -93,6 +93,7 @@ class MetricSubmap(DataParser):
             "depth_filenames": _paths(submap, kfs, "depth_path"),
             "normal_filenames": _paths(submap, kfs, "normal_path"),
             "gt_depth_filenames": _paths(submap, kfs, "gt_depth_path"),
+            "camera_centres": c2w[:, :3, 3].clone(),  # for the metric scene scale
             "submap": submap.root.name,
         }
         return DataparserOutputs(

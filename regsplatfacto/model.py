@@ -1,0 +1,232 @@
+"""`RegSplatfactoModel`: splatfacto trained in a submap's metric frame with geometric supervision —
+MVS depth L1 and normal-cosine losses, and a scheduled symmetric LiDAR Chamfer loss — from
+LiDAR-seeded Gaussians (paper Sec. III-B). One class serves every ablation variant; the variants
+differ only in their config (regsplatfacto/method_configs.py).
+
+Renders through `regsplatfacto.raster.rasterization`: gsplat's CUDA kernels on a GPU, the
+pure-PyTorch reference on a CPU.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass, field
+from typing import Dict, Literal, Type, Union
+
+import torch
+from nerfstudio.cameras.cameras import Cameras
+from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoModelConfig
+
+from regsplatfacto import losses
+from regsplatfacto.geometry import w2c_cv_from_c2w_gl
+from regsplatfacto.lpips import OfflineLPIPS
+from regsplatfacto.raster import rasterization
+
+
+@dataclass
+class RegSplatfactoModelConfig(SplatfactoModelConfig):
+    """splatfacto's settings plus the geometric supervision; all overridable from `ns-train`."""
+
+    _target: Type = field(default_factory=lambda: RegSplatfactoModel)
+    background_color: Literal["random", "black", "white"] = "black"
+    """Black: the sky of the planetary-analog worlds is black, and a random background would make
+    Gaussians paint it (floaters)."""
+    output_depth_during_training: bool = True
+    lidar_init: bool = True
+    """Seed Gaussians from the submap's LiDAR cloud (coloured from the keyframes); otherwise
+    `num_random` Gaussians uniform in the scene box."""
+    depth_loss_weight: float = 0.05
+    """lambda_MVSD: MVS depth L1 over valid pixels (0 disables; > 0 needs depth priors)."""
+    normal_loss_weight: float = 0.1
+    """lambda_MVSN: 1 - cosine between normals of the rendered depth and MVS normals (0 disables)."""
+    chamfer_weight: float = 5e-5
+    """lambda_Ch after the ramp (0 disables)."""
+    chamfer_start: int = 2000
+    """Step at which the Chamfer weight starts its linear ramp from 0."""
+    chamfer_end: int = 8000
+    """Step at which the Chamfer weight reaches `chamfer_weight`."""
+    completeness_weight: float = 1.0
+    """lambda_comp: weight of LiDAR→rendered completeness against rendered→LiDAR accuracy."""
+    chamfer_reduction: Literal["sum", "mean"] = "sum"
+    """Sum over the sampled points (with 4096 samples lambda_Ch = 5e-5 weighs 1 m of mean distance
+    like 0.2 of photometric loss) or mean (then lambda_Ch = 5e-5 makes the term ~1e-3 of the
+    photometric loss: no measurable effect)."""
+    chamfer_samples: int = 4096
+    """Rendered points and in-view LiDAR points sampled per step for the Chamfer terms."""
+    min_accumulation: float = 0.5
+    """Rendered pixels below this opacity take no part in the geometric losses."""
+    rasterizer: Literal["auto", "gsplat", "torch"] = "auto"
+    """auto: gsplat's CUDA kernels for CUDA tensors, the pure-PyTorch reference otherwise."""
+    metric_scale: bool = True
+    """Scale splatfacto's absolute thresholds (densify/cull size) and the means learning rate by the
+    submap's size (1.1 x the largest camera distance from their mean), as gsplat's own trainer does;
+    splatfacto assumes poses normalised to [-1, 1]."""
+
+
+@contextlib.contextmanager
+def _offline_lpips():
+    """splatfacto's `populate_modules` builds torchmetrics' LPIPS, which downloads AlexNet at once;
+    build the offline one in its place."""
+    import torchmetrics.image.lpip as lpip
+
+    original = lpip.LearnedPerceptualImagePatchSimilarity
+    lpip.LearnedPerceptualImagePatchSimilarity = OfflineLPIPS
+    try:
+        yield
+    finally:
+        lpip.LearnedPerceptualImagePatchSimilarity = original
+
+
+class RegSplatfactoModel(SplatfactoModel):
+    config: RegSplatfactoModelConfig
+
+    def populate_modules(self):
+        meta = self.kwargs.get("metadata", {})
+        cfg = self.config
+        submap = meta.get("submap", "the submap")
+        for weight, key, what in ((cfg.depth_loss_weight, "depth_filenames", "depth"),
+                                  (cfg.normal_loss_weight, "normal_filenames", "normal")):  # fmt: skip
+            if weight > 0 and meta.get(key) is None:
+                raise ValueError(f"{submap}: this variant needs MVS {what} priors ({what}_file_path in "
+                                 "transforms.json), and the submap has none; run `reloc-mvs` first or use a "
+                                 "variant without MVS supervision")  # fmt: skip
+        if cfg.chamfer_weight > 0 and "lidar_xyz" not in meta:
+            raise ValueError(f"{submap}: the Chamfer loss needs the LiDAR cloud (metric-submap dataparser)")
+        # Seeds go to splatfacto without colours (its colour branch calls .cuda()); colours are set below.
+        colours = None
+        if cfg.lidar_init and self.seed_points is not None:
+            xyz, colours = self.seed_points
+            self.seed_points = (xyz, colours[:0])
+        else:
+            lo, hi = self.scene_box.aabb
+            xyz = lo + (hi - lo) * torch.rand(cfg.num_random, 3)
+            self.seed_points = (xyz, torch.zeros(0, 3, dtype=torch.uint8))
+        cfg_random_init, cfg.random_init = cfg.random_init, False
+        with _offline_lpips():
+            super().populate_modules()
+        cfg.random_init = cfg_random_init
+        if colours is not None and len(colours):
+            rgb = colours.float() / 255.0
+            dc = RGB2SH(rgb) if cfg.sh_degree > 0 else torch.logit(rgb, eps=1e-10)
+            self.gauss_params["features_dc"].data.copy_(dc)
+
+        self.lidar = losses.LidarCloud(meta["lidar_xyz"]) if "lidar_xyz" in meta else None
+        self.scene_scale = 1.0
+        if cfg.metric_scale and meta.get("camera_centres") is not None:
+            c = meta["camera_centres"]
+            self.scene_scale = max(1.0, 1.1 * float((c - c.mean(0)).norm(dim=-1).max()))
+            self.strategy_state = self.strategy.initialize_state(scene_scale=self.scene_scale)
+        self._view = None
+
+    def step_cb(self, optimizers, step):
+        super().step_cb(optimizers, step)
+        if self.config.metric_scale and "means" in optimizers.optimizers:
+            # Idempotent (also after resuming): the base lr from the config, times the scene scale.
+            base = optimizers.config["means"]["optimizer"].lr * self.scene_scale
+            scheduler = optimizers.schedulers.get("means")
+            if scheduler is not None:
+                scheduler.base_lrs = [base for _ in scheduler.base_lrs]
+            if step == 0 or scheduler is None:
+                for group in optimizers.optimizers["means"].param_groups:
+                    group["lr"] = base
+
+    def get_outputs(self, camera: Cameras) -> Dict[str, Union[torch.Tensor, list]]:
+        """splatfacto's `get_outputs`, with the device-neutral dispatch instead of gsplat's CUDA
+        rasterizer and `.cuda()` calls, and the view kept for the geometric losses."""
+        if not isinstance(camera, Cameras):
+            return {}
+        if self.training:
+            assert camera.shape[0] == 1, "Only one camera at a time"
+            c2w_gl = self.camera_optimizer.apply_to_camera(camera)
+        else:
+            c2w_gl = camera.camera_to_worlds
+        if self.crop_box is not None and not self.training:
+            crop = self.crop_box.within(self.means).squeeze()
+            if crop.sum() == 0:
+                return self.get_empty_outputs(int(camera.width.item()), int(camera.height.item()), self.background_color)
+        else:
+            crop = slice(None)
+        colors = torch.cat((self.features_dc[crop][:, None, :], self.features_rest[crop]), dim=1)
+        if self.config.sh_degree > 0:
+            sh_degree = min(self.step // self.config.sh_degree_interval, self.config.sh_degree)
+        else:
+            colors, sh_degree = torch.sigmoid(colors).squeeze(1), None
+
+        scale = self._get_downscale_factor()
+        camera.rescale_output_resolution(1 / scale)
+        viewmat = w2c_cv_from_c2w_gl(c2w_gl)
+        K = camera.get_intrinsics_matrices().to(self.device)
+        W, H = int(camera.width.item()), int(camera.height.item())
+        self.last_size = (H, W)
+        camera.rescale_output_resolution(scale)
+        render_mode = "RGB+ED" if (self.config.output_depth_during_training or not self.training) else "RGB"
+        render, alpha, self.info = rasterization(
+            means=self.means[crop], quats=self.quats[crop], scales=torch.exp(self.scales[crop]),
+            opacities=torch.sigmoid(self.opacities[crop]).squeeze(-1), colors=colors, viewmats=viewmat, Ks=K,
+            width=W, height=H, packed=False, near_plane=0.01, far_plane=1e10, render_mode=render_mode,
+            sh_degree=sh_degree, sparse_grad=False, absgrad=self.strategy.absgrad,
+            rasterize_mode=self.config.rasterize_mode, backend=self.config.rasterizer,
+        )  # fmt: skip
+        if self.training:
+            self.strategy.step_pre_backward(self.gauss_params, self.optimizers, self.strategy_state, self.step, self.info)
+            self._view = (K[0], viewmat[0], H, W)
+        background = self._get_background_color()
+        rgb = torch.clamp(render[..., :3] + (1 - alpha) * background, 0.0, 1.0)
+        if self.config.use_bilateral_grid and self.training and camera.metadata and "cam_idx" in camera.metadata:
+            rgb = self._apply_bilateral_grid(rgb, camera.metadata["cam_idx"], H, W)
+        depth = None
+        if render_mode == "RGB+ED":
+            depth = render[..., 3:4]
+            depth = torch.where(alpha > 0, depth, depth.detach().max()).squeeze(0)
+        if background.shape[0] == 3 and not self.training:
+            background = background.expand(H, W, 3)
+        return {"rgb": rgb.squeeze(0), "depth": depth, "accumulation": alpha.squeeze(0), "background": background}
+
+    def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, torch.Tensor]:
+        loss = super().get_loss_dict(outputs, batch, metrics_dict)
+        if not self.training or self._view is None:
+            return loss
+        cfg = self.config
+        K, w2c, H, W = self._view
+        depth, covered = outputs["depth"], outputs["accumulation"] > cfg.min_accumulation
+        factor = self._get_downscale_factor()
+        if cfg.depth_loss_weight > 0:
+            prior = batch["depth_prior"].to(self.device)
+            prior, valid = losses.masked_mean_pool(prior, prior > 0, factor)
+            loss["mvs_depth"] = cfg.depth_loss_weight * losses.depth_l1(depth, prior, valid & covered)
+        if cfg.normal_loss_weight > 0:
+            prior = batch["normal_prior"].to(self.device)
+            prior, valid = losses.masked_mean_pool(prior, prior.norm(dim=-1, keepdim=True) > 0.5, factor)
+            prior = torch.nn.functional.normalize(prior, dim=-1)
+            normals, ok = losses.normals_from_depth(depth, K, covered)
+            loss["mvs_normal"] = cfg.normal_loss_weight * losses.normal_cosine(normals, prior, ok & valid)
+        weight = losses.chamfer_weight(self.step, cfg.chamfer_start, cfg.chamfer_end, cfg.chamfer_weight)
+        if weight > 0:
+            loss["lidar_chamfer"] = weight * self.chamfer(depth, covered, K, w2c, H, W)
+        return loss
+
+    def chamfer(self, depth, covered, K, w2c, H, W) -> torch.Tensor:
+        """Symmetric Chamfer between the rendered-depth points of this view and the LiDAR cloud:
+        accuracy (rendered → LiDAR) + lambda_comp x completeness (in-view LiDAR → rendered)."""
+        cfg = self.config
+        pts = losses.points_from_depth(depth, K)[covered[..., 0]]
+        pts = pts[losses.subsample(len(pts), cfg.chamfer_samples, device=pts.device)]
+        c2w = torch.linalg.inv(w2c)
+        pts = pts @ c2w[:3, :3].T + c2w[:3, 3]
+        acc = losses.chamfer_accuracy(pts, self.lidar, cfg.chamfer_reduction)
+        lidar = self.lidar.xyz.to(self.device)
+        inside, u, v, z = losses.project(lidar, w2c, K, W, H)
+        # LiDAR points well behind the rendered surface are hidden from this view: they would drag
+        # the near surface to the far one. Points where nothing is rendered yet stay.
+        d = depth.detach()[v, u, 0]
+        seen = inside & (~covered[v, u, 0] | (z <= 1.2 * d + 0.3))
+        lidar = lidar[seen]
+        lidar = lidar[losses.subsample(len(lidar), cfg.chamfer_samples, device=lidar.device)]
+        comp = losses.chamfer_completeness(lidar, pts, cfg.chamfer_reduction)
+        return acc + cfg.completeness_weight * comp
+
+    def get_metrics_dict(self, outputs, batch) -> Dict[str, torch.Tensor]:
+        metrics = super().get_metrics_dict(outputs, batch)
+        metrics["scene_scale"] = torch.tensor(self.scene_scale)
+        return metrics
+

@@ -1,0 +1,1 @@
+"""Evaluation: reconstruction metrics of trained submaps, relocalization errors and recall, reports."""

@@ -1,0 +1,1 @@
+"""MVS depth and normal priors for the keyframes of each submap (`reloc-mvs`)."""

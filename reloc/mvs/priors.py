@@ -1,0 +1,53 @@
+"""Writing MVS priors into a submap: `mvs/depth/<kf>.npy` (z-depth, metres, 0 = invalid),
+`mvs/normal/<kf>.npy` (unit normals in the OpenCV camera frame, facing the camera, 0 = invalid),
+linked from transforms.json as each frame's `depth_file_path` and `normal_file_path`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from regsplatfacto.data.submap import TRANSFORMS, Keyframe, load_submap
+from regsplatfacto.losses import normals_from_depth
+
+
+def normals_of(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Camera-frame normals `[H, W, 3]` of a z-depth map `[H, W]` by central differences (0 where undefined)."""
+    d = torch.from_numpy(depth.astype(np.float64))[..., None]
+    n, ok = normals_from_depth(d, torch.from_numpy(K))
+    return (n * ok).numpy().astype(np.float32)
+
+
+def write_priors(root: Path, priors: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
+    """Save `{keyframe name: (depth [H, W], normals [H, W, 3])}` and link them in transforms.json."""
+    root = Path(root)
+    (root / "mvs" / "depth").mkdir(parents=True, exist_ok=True)
+    (root / "mvs" / "normal").mkdir(parents=True, exist_ok=True)
+    meta = json.loads((root / TRANSFORMS).read_text())
+    for frame in meta["frames"]:
+        name = Path(frame["file_path"]).stem
+        if name not in priors:
+            continue
+        depth, normals = priors[name]
+        frame["depth_file_path"] = f"mvs/depth/{name}.npy"
+        frame["normal_file_path"] = f"mvs/normal/{name}.npy"
+        np.save(root / frame["depth_file_path"], depth.astype(np.float32))
+        np.save(root / frame["normal_file_path"], normals.astype(np.float32))
+    (root / TRANSFORMS).write_text(json.dumps(meta, indent=1) + "\n")
+
+
+def exact_priors(kf: Keyframe) -> tuple[np.ndarray, np.ndarray]:
+    """The oracle prior of a synthetic keyframe: its exact depth and the normals of that depth."""
+    if kf.gt_depth_path is None:
+        raise ValueError(f"{kf.image_path}: no gt_depth_file_path; exact priors exist only for synthetic worlds")
+    depth = np.load(kf.gt_depth_path)
+    return depth, normals_of(depth, kf.intrinsics.K())
+
+
+def write_exact_priors(root: Path) -> None:
+    """Oracle MVS priors for a synthetic submap (an upper bound for the MVS-supervised variants)."""
+    submap = load_submap(root, check_images=False)
+    write_priors(root, {kf.name: exact_priors(kf) for kf in submap.keyframes})

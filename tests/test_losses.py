@@ -1,0 +1,86 @@
+"""The geometric losses against hand-computed values and analytic geometry."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from regsplatfacto import losses
+
+
+def test_depth_l1_over_valid_pixels_only():
+    depth = torch.tensor([[[1.0], [2.0]], [[3.0], [4.0]]])
+    prior = torch.tensor([[[1.5], [0.0]], [[2.0], [8.0]]])
+    valid = prior > 0
+    valid[1, 1] = False  # excluded although the prior is set
+    # |1 - 1.5| + |3 - 2| over 2 valid pixels
+    assert losses.depth_l1(depth, prior, valid).item() == pytest.approx(0.75)
+    assert losses.depth_l1(depth, prior, torch.zeros_like(valid)).item() == 0.0
+
+
+def _plane_depth(n_cam, offset, K, h, w):
+    """z-depth of the plane n . p = offset (camera frame) through each pixel centre."""
+    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float64) + 0.5, torch.arange(w, dtype=torch.float64) + 0.5,
+                          indexing="ij")  # fmt: skip
+    rays = torch.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], torch.ones_like(u)], -1)
+    return (offset / (rays @ n_cam))[..., None]
+
+
+@pytest.mark.parametrize("normal", [(0.0, 0.0, -1.0), (0.3, -0.6, -0.74)])
+def test_normals_of_a_plane(normal):
+    K = torch.tensor([[40.0, 0, 16.0], [0, 40.0, 12.0], [0, 0, 1]], dtype=torch.float64)
+    n = torch.nn.functional.normalize(torch.tensor(normal, dtype=torch.float64), dim=0)
+    depth = _plane_depth(n, -5.0, K, 24, 32)  # n . p = -5: the plane faces the camera
+    assert (depth > 0).all()
+    est, ok = losses.normals_from_depth(depth, K)
+    assert ok.sum() == 22 * 30 and not ok[0].any() and not ok[:, 0].any()
+    torch.testing.assert_close(est[ok[..., 0]], n.expand(22 * 30, 3), atol=1e-9, rtol=0)
+
+
+def test_normal_cosine():
+    a = torch.tensor([[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]])
+    b = torch.tensor([[[math.cos(0.5), math.sin(0.5), 0.0], [0.0, 1.0, 0.0]]])
+    valid = torch.ones(1, 2, 1, dtype=torch.bool)
+    assert losses.normal_cosine(a, b, valid).item() == pytest.approx(1 - (math.cos(0.5) + 1) / 2)
+    valid[0, 0] = False
+    assert losses.normal_cosine(a, b, valid).item() == pytest.approx(0.0, abs=1e-7)
+
+
+def test_chamfer_terms_and_their_gradients():
+    lidar = losses.LidarCloud(torch.tensor([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]]))
+    pts = torch.tensor([[0.0, 3.0, 4.0], [9.0, 0.0, 0.0]], requires_grad=True)
+    acc = losses.chamfer_accuracy(pts, lidar)
+    assert acc.item() == pytest.approx((5.0 + 1.0) / 2)
+    acc.backward()
+    # d|p - q| / dp is the unit vector from q to p, halved by the mean.
+    torch.testing.assert_close(pts.grad, torch.tensor([[0.0, 0.3, 0.4], [-0.5, 0.0, 0.0]]))
+    assert losses.chamfer_accuracy(pts.detach(), lidar, "sum").item() == pytest.approx(6.0)
+    # Completeness: each LiDAR point to its nearest rendered point.
+    pts2 = torch.tensor([[0.0, 0.0, 2.0], [0.0, 0.0, 7.0]], requires_grad=True)
+    comp = losses.chamfer_completeness(lidar.xyz, pts2)
+    assert comp.item() == pytest.approx((2.0 + math.hypot(10.0, 2.0)) / 2)
+    comp.backward()
+    assert pts2.grad[1].abs().sum() == 0, "the far rendered point is nobody's nearest"
+
+
+def test_chamfer_weight_schedule():
+    w = [losses.chamfer_weight(s, 2000, 8000, 5e-5) for s in (0, 1999, 2000, 5000, 8000, 20000)]
+    assert w == pytest.approx([0.0, 0.0, 0.0, 2.5e-5, 5e-5, 5e-5])
+
+
+def test_masked_mean_pool_ignores_invalid_pixels():
+    d = torch.tensor([[1.0, 0.0, 4.0, 4.0], [3.0, 0.0, 4.0, 4.0]])[..., None]
+    out, valid = losses.masked_mean_pool(d, d > 0, 2)
+    torch.testing.assert_close(out[..., 0], torch.tensor([[2.0, 4.0]]))  # (1 + 3) / 2, not (1 + 3) / 4
+    assert valid.all()
+
+
+def test_project():
+    K = torch.tensor([[100.0, 0, 50.0], [0, 100.0, 40.0], [0, 0, 1]])
+    w2c = torch.eye(4)
+    pts = torch.tensor([[0.0, 0.0, 2.0], [0.98, 0.4, 2.0], [0.0, 0.0, -2.0], [5.0, 0.0, 1.0]])
+    inside, u, v, z = losses.project(pts, w2c, K, 100, 80)
+    assert inside.tolist() == [True, True, False, False]
+    assert (u[:2].tolist(), v[:2].tolist()) == ([50, 99], [40, 60])

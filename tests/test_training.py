@@ -1,0 +1,161 @@
+"""Every regsplatfacto variant trains through `ns-train` on a CPU and learns; the checkpoints work with
+`ns-export`, `ns-viewer` and `reloc-recon`.
+
+The MVS-supervised variants get oracle priors (the synthetic world's exact depth and its normals),
+so this tests the training machinery, not an MVS backend.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from plyfile import PlyData
+
+from regsplatfacto.data.ply import read_points_ply
+from regsplatfacto.method_configs import VARIANTS
+from reloc.checkpoints import load_pipeline
+from reloc.eval.recon import reconstruction_metrics
+from reloc.mvs.priors import write_exact_priors
+
+BIN = Path(sys.executable).parent
+ENV = dict(os.environ, TORCH_COMPILE_DISABLE="1", COLUMNS="200")
+SHORT = [  # a CI-sized schedule: 200 steps at full resolution, refinement and Chamfer ramp scaled down
+    "--max-num-iterations", "200", "--steps-per-eval-image", "0", "--steps-per-eval-all-images", "0",
+    "--steps-per-eval-batch", "0", "--vis", "tensorboard",
+    "--pipeline.model.num-downscales", "0", "--pipeline.model.warmup-length", "50",
+    "--pipeline.model.refine-every", "25", "--pipeline.model.sh-degree-interval", "50",
+    "--pipeline.model.chamfer-start", "20", "--pipeline.model.chamfer-end", "80",
+    "--pipeline.model.num-random", "20000",
+]  # fmt: skip
+RANDOM_INIT = {"regsplatfacto-photo", "regsplatfacto-mvsa"}
+
+
+@pytest.fixture(scope="module")
+def runs(tiny_world, tmp_path_factory):
+    """method → config.yml of a short training run of each variant on the tiny world's submap_001."""
+    root = tmp_path_factory.mktemp("training")
+    world = root / "world"
+    shutil.copytree(tiny_world, world)
+    write_exact_priors(world / "submap_001")
+    out = {}
+    for method in VARIANTS:
+        proc = subprocess.run([str(BIN / "ns-train"), method, "--output-dir", str(root / "outputs"), *SHORT,
+                               "metric-submap", "--data", str(world / "submap_001")],
+                              capture_output=True, text=True, env=ENV)  # fmt: skip
+        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+        (config,) = (root / "outputs" / "submap_001" / method).glob("*/config.yml")
+        out[method] = config
+    return out
+
+
+@pytest.fixture(scope="module")
+def metrics(runs):
+    """method → (untrained, trained) reconstruction metrics; untrained = the same config and seed, no steps."""
+    out = {}
+    for method, config_path in runs.items():
+        config, pipeline, step = load_pipeline(config_path)
+        assert step == 199
+        torch.manual_seed(42)
+        fresh = config.pipeline.setup(device="cpu", test_mode="val")
+        fresh.eval()
+        out[method] = (reconstruction_metrics(fresh), reconstruction_metrics(pipeline))
+    return out
+
+
+def test_every_variant_learns(metrics):
+    for method, (before, after) in metrics.items():
+        assert after["psnr"] > before["psnr"] + 1.0, (method, before["psnr"], after["psnr"])
+        if method in RANDOM_INIT:
+            assert after["chamfer"] < 0.7 * before["chamfer"], (method, before["chamfer"], after["chamfer"])
+        else:
+            # Seeded from the LiDAR, the start already lies on it (Chamfer ~ LiDAR noise); photometric
+            # training drifts from it, geometric supervision holds it close.
+            assert before["chamfer"] < 0.3, (method, before["chamfer"])
+
+
+def test_geometric_supervision_beats_photometric(metrics):
+    chamfer = {m: after["chamfer"] for m, (_, after) in metrics.items()}
+    photo = chamfer.pop("regsplatfacto-photo")
+    assert all(c < photo for c in chamfer.values()), (photo, chamfer)
+    assert chamfer["regsplatfacto-mvsa"] < 0.7 * photo, "MVS depth/normals alone fix much of random init's geometry"
+    # The Chamfer loss keeps LiDAR-seeded geometry closer to the LiDAR than photometric training alone.
+    assert chamfer["regsplatfacto-chamfer-lidar"] < chamfer["regsplatfacto-lidar"]
+    assert chamfer["regsplatfacto"] < chamfer["regsplatfacto-lidar"]
+
+
+def test_mvs_variants_need_priors(tiny_world):
+    config = copy.deepcopy(VARIANTS["regsplatfacto"].config)
+    config.pipeline.datamanager.dataparser.data = tiny_world / "submap_000"  # no MVS priors there
+    with pytest.raises(ValueError, match=r"submap_000: this variant needs MVS depth priors .*reloc-mvs"):
+        config.pipeline.setup(device="cpu", test_mode="val")
+
+
+def test_metric_frame_scale_and_backend(runs):
+    config, pipeline, _ = load_pipeline(runs["regsplatfacto"])
+    model = pipeline.model
+    centres = pipeline.datamanager.train_dataparser_outputs.metadata["camera_centres"]
+    assert model.scene_scale == pytest.approx(1.1 * float((centres - centres.mean(0)).norm(dim=-1).max()))
+    assert model.scene_scale > 2.0, "a 12 m submap is not normalised to [-1, 1]"
+    assert model.config.rasterizer == "auto" and not model.means.is_cuda
+    assert "gsplat.cuda._backend" not in sys.modules
+
+
+def test_export_is_in_the_metric_frame(runs, tmp_path, tiny_world):
+    proc = subprocess.run([str(BIN / "ns-export"), "gaussian-splat", "--load-config", str(runs["regsplatfacto"]),
+                           "--output-dir", str(tmp_path)], capture_output=True, text=True, env=ENV)  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    vertex = PlyData.read(str(tmp_path / "splat.ply"))["vertex"]
+    xyz = np.stack([vertex["x"], vertex["y"], vertex["z"]], -1)
+    lidar, _ = read_points_ply(tiny_world / "submap_001" / "lidar.ply")
+    lo, hi = lidar.min(0) - 2.0, lidar.max(0) + 2.0
+    assert len(xyz) > 1000
+    assert np.mean(np.all((xyz >= lo) & (xyz <= hi), axis=1)) > 0.95
+    assert np.ptp(xyz[:, 0]) > 10.0, "metres, not a normalised frame"
+
+
+def test_viewer_answers_http(runs):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen([str(BIN / "ns-viewer"), "--load-config", str(runs["regsplatfacto"]),
+                             "--viewer.websocket-host", "127.0.0.1", "--viewer.websocket-port", str(port)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=ENV)  # fmt: skip
+    try:
+        deadline, status = time.time() + 120, None
+        while time.time() < deadline and proc.poll() is None:
+            try:
+                status = urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=2).status
+                break
+            except OSError:
+                time.sleep(1.0)
+        assert status == 200, proc.stdout.read().decode()[-3000:] if proc.poll() is not None else "no answer"
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
+def test_recon_command(runs, tmp_path):
+    out = tmp_path / "recon.json"
+    configs = [str(runs["regsplatfacto"]), str(runs["regsplatfacto-photo"])]
+    proc = subprocess.run([str(BIN / "reloc-recon"), "--checkpoints", *configs, "--out", str(out)],
+                          capture_output=True, text=True, env=ENV, cwd=tmp_path)  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    results = json.loads(out.read_text())
+    assert set(results) == set(configs)
+    assert {r["method"] for r in results.values()} == {"regsplatfacto", "regsplatfacto-photo"}
+    for r in results.values():
+        assert r["submap"] == "submap_001" and r["lpips"] is None
+        assert 0 < r["chamfer"] < 10 and 10 < r["psnr"] < 60 and 0 < r["ssim"] <= 1
+    assert "Table I" in proc.stdout and "3DGS + MVSA + LiDAR + Chamfer (ours)" in proc.stdout
