@@ -13,13 +13,27 @@ $(STAMP): pyproject.toml scripts/setup_env.sh
 setup: $(STAMP)
 
 DEMO_OUT ?= outputs/demo
+DEMO_STEPS ?= 300
+DEMO_SUBMAP ?= submap_001
+DEMO_METHODS ?= regsplatfacto-photo regsplatfacto-chamfer-lidar
+# A CPU-sized schedule: full resolution, refinement and the Chamfer ramp scaled to DEMO_STEPS.
+DEMO_TRAIN_ARGS = --vis tensorboard --max-num-iterations $(DEMO_STEPS) --steps-per-eval-image 0 \
+	--steps-per-eval-all-images 0 --steps-per-eval-batch 0 --pipeline.model.num-downscales 0 \
+	--pipeline.model.warmup-length 60 --pipeline.model.refine-every 30 --pipeline.model.sh-degree-interval 60 \
+	--pipeline.model.chamfer-start 30 --pipeline.model.chamfer-end 120 --pipeline.model.num-random 20000
 
-# The main job, the most complete pipeline that exists so far: the `small` benchmark world
-# (reused when it is already there), loaded through nerfstudio, and a rasterizer speed check.
+# The main job, the most complete pipeline that exists so far: the `small` benchmark world,
+# validated through nerfstudio's dataparser; the photometric baseline and the LiDAR-supervised
+# variant trained on one of its submaps on the CPU; their Table I metrics. Reuses what exists.
 demo: $(STAMP)
 	@test -f $(DEMO_OUT)/world/manifest.json || $(VENV)/bin/reloc-synth small --out $(DEMO_OUT)/world
 	$(VENV)/bin/reloc-validate $(DEMO_OUT)/world
-	$(PY) -m benchmarks.raster_cpu_speed --repeats 5
+	@for m in $(DEMO_METHODS); do \
+	  ls $(DEMO_OUT)/runs/$(DEMO_SUBMAP)/$$m/*/nerfstudio_models/*.ckpt >/dev/null 2>&1 || \
+	  $(VENV)/bin/ns-train $$m --output-dir $(DEMO_OUT)/runs $(DEMO_TRAIN_ARGS) \
+	    metric-submap --data $(DEMO_OUT)/world/$(DEMO_SUBMAP) || exit 1; \
+	done
+	$(VENV)/bin/reloc-recon --checkpoints $(DEMO_OUT)/runs/$(DEMO_SUBMAP)/*/*/config.yml --out $(DEMO_OUT)/recon.json
 
 # pytest exits 5 when it collects nothing: that is a broken suite, not a pass.
 test: $(STAMP)

@@ -7,6 +7,7 @@ in the submap frame. Validity masks are boolean `[H, W, 1]`.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from scipy.spatial import cKDTree
 from torch import Tensor
@@ -55,16 +56,74 @@ def normal_cosine(normals: Tensor, prior: Tensor, valid: Tensor) -> Tensor:
 
 
 class LidarCloud:
-    """A fixed LiDAR cloud `[N, 3]` (submap frame) with a KD-tree for nearest-neighbour matching."""
+    """A fixed LiDAR cloud `[N, 3]` (submap frame) for nearest-neighbour matching.
 
-    def __init__(self, xyz: Tensor):
+    On a CPU, matches come from a KD-tree. On CUDA, without waiting for the host: queries near
+    the cloud (in a band of cells twice the point spacing around it) take the nearest of the `k`
+    cloud points nearest to their cell's centre, looked up in a table built once (exact for >99 %
+    of such queries); the others (floaters) are matched by brute force against the whole cloud,
+    in chunks.
+    """
+
+    def __init__(self, xyz: Tensor, k: int = 8):
         self.xyz = xyz
+        self.k = k
         self.tree = cKDTree(xyz.detach().cpu().numpy())
+        self._tables = None
 
-    def nearest(self, points: Tensor) -> Tensor:
-        """The cloud's nearest point `[M, 3]` to each of `points [M, 3]` (no gradient)."""
+    def on(self, device) -> Tensor:
+        """The cloud on `device`, moved there once."""
+        if self.xyz.device != torch.device(device):
+            self.xyz = self.xyz.to(device)
+        return self.xyz
+
+    def nearest(self, points: Tensor, method: str = "auto") -> Tensor:
+        """The cloud's nearest point `[M, 3]` to each of `points [M, 3]` (no gradient). `method`:
+        "kdtree" (exact), "grid" (the lookup tables) or "auto" (the tables on CUDA)."""
+        cloud = self.on(points.device)
+        if method == "grid" or (method == "auto" and points.is_cuda):
+            return cloud[self._grid_nearest(points.detach())]
         _, idx = self.tree.query(points.detach().cpu().numpy())
-        return self.xyz.to(points.device)[torch.from_numpy(idx).to(points.device)]
+        return cloud[torch.from_numpy(idx).to(points.device)]
+
+    def _build_tables(self, device, dtype) -> dict:
+        pts = self.tree.data
+        k = min(self.k, len(pts))
+        sample = pts[np.random.default_rng(0).choice(len(pts), min(len(pts), 20000), replace=False)]
+        fine = max(2.0 * float(np.median(self.tree.query(sample, k=2)[0][:, 1])), 1e-3)
+        lo = pts.min(0) - 2.0 * fine
+        dims = np.ceil((pts.max(0) + 2.0 * fine - lo) / fine).astype(np.int64) + 1
+        # The band: every cell holding a point, and its 26 neighbours.
+        occupied = np.unique(np.floor((pts - lo) / fine).astype(np.int64), axis=0)
+        offsets = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
+        band_ijk = np.unique((occupied[:, None] + offsets[None]).reshape(-1, 3), axis=0)
+        band = (band_ijk * [dims[1] * dims[2], dims[2], 1]).sum(-1)  # sorted, as band_ijk is
+        cand = self.tree.query(lo + (band_ijk + 0.5) * fine, k=k)[1].reshape(len(band), -1)
+        return {"lo": torch.as_tensor(lo, dtype=dtype, device=device), "fine": fine,
+                "dims": torch.as_tensor(dims, device=device), "band": torch.as_tensor(band, device=device),
+                "cand": torch.as_tensor(cand, dtype=torch.int32, device=device)}  # fmt: skip
+
+    def _grid_nearest(self, q: Tensor, chunk: int = 32768) -> Tensor:
+        if self._tables is None or self._tables["band"].device != q.device:
+            self._tables = self._build_tables(q.device, q.dtype)
+        t = self._tables
+        ijk = torch.minimum(((q - t["lo"]) / t["fine"]).floor().long().clamp_min(0), t["dims"] - 1)
+        key = (ijk[:, 0] * t["dims"][1] + ijk[:, 1]) * t["dims"][2] + ijk[:, 2]
+        pos = torch.searchsorted(t["band"], key).clamp_max(len(t["band"]) - 1)
+        in_band = t["band"][pos] == key
+        options = t["cand"][pos].long()  # [M, k]
+        d = (self.xyz[options] - q[:, None]).norm(dim=-1)
+        idx = options.gather(1, d.argmin(dim=1, keepdim=True))[:, 0]
+        far = (~in_band).nonzero().squeeze(1)
+        if len(far):
+            best_d = torch.full((len(far),), float("inf"), device=q.device, dtype=q.dtype)
+            best_i = torch.zeros(len(far), dtype=torch.long, device=q.device)
+            for s in range(0, len(self.xyz), chunk):
+                m, i = torch.cdist(q[far], self.xyz[s : s + chunk]).min(dim=1)
+                better = m < best_d
+                best_d, best_i = torch.where(better, m, best_d), torch.where(better, i + s, best_i)
+            idx[far] = best_i
+        return idx
 
 
 def _reduce(d: Tensor, reduction: str) -> Tensor:
@@ -117,11 +176,12 @@ def chamfer_weight(step: int, start: int = 2000, end: int = 8000, final: float =
     return final * (step - start) / (end - start)
 
 
-def subsample(n: int, k: int, generator: torch.Generator | None = None, device=None) -> Tensor:
-    """Indices of `min(n, k)` items drawn without replacement."""
+def subsample(n: int, k: int, device=None) -> Tensor:
+    """Indices of up to `k` of `n` items: all of them when `n <= k`, else `k` drawn uniformly
+    (with replacement: drawn on the device, no host sync; repeats are rare and harmless here)."""
     if n <= k:
         return torch.arange(n, device=device)
-    return torch.randperm(n, generator=generator, device="cpu")[:k].to(device)
+    return torch.randint(0, n, (k,), device=device)
 
 
 def masked_mean_pool(values: Tensor, valid: Tensor, factor: int) -> tuple[Tensor, Tensor]:

@@ -13,9 +13,12 @@ import contextlib
 from dataclasses import dataclass, field
 from typing import Dict, Literal, Type, Union
 
+import numpy as np
 import torch
 from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoModelConfig
+
+from scipy.spatial import cKDTree
 
 from regsplatfacto import losses
 from regsplatfacto.geometry import w2c_cv_from_c2w_gl
@@ -64,7 +67,7 @@ class RegSplatfactoModelConfig(SplatfactoModelConfig):
 
 
 @contextlib.contextmanager
-def _offline_lpips():
+def offline_lpips():
     """splatfacto's `populate_modules` builds torchmetrics' LPIPS, which downloads AlexNet at once;
     build the offline one in its place."""
     import torchmetrics.image.lpip as lpip
@@ -102,7 +105,7 @@ class RegSplatfactoModel(SplatfactoModel):
             xyz = lo + (hi - lo) * torch.rand(cfg.num_random, 3)
             self.seed_points = (xyz, torch.zeros(0, 3, dtype=torch.uint8))
         cfg_random_init, cfg.random_init = cfg.random_init, False
-        with _offline_lpips():
+        with offline_lpips():
             super().populate_modules()
         cfg.random_init = cfg_random_init
         if colours is not None and len(colours):
@@ -117,6 +120,13 @@ class RegSplatfactoModel(SplatfactoModel):
             self.scene_scale = max(1.0, 1.1 * float((c - c.mean(0)).norm(dim=-1).max()))
             self.strategy_state = self.strategy.initialize_state(scene_scale=self.scene_scale)
         self._view = None
+
+    def k_nearest_sklearn(self, x: torch.Tensor, k: int):
+        """splatfacto's initial-scale neighbours, by scipy's KD-tree (exact, like scikit-learn's,
+        faster here, and scikit-learn is not a nerfstudio dependency): distances and indices `[N, k]`."""
+        pts = x.detach().cpu().numpy()
+        dist, idx = cKDTree(pts).query(pts, k=k + 1)
+        return dist[:, 1:].astype(np.float32), idx[:, 1:].astype(np.float32)
 
     def step_cb(self, optimizers, step):
         super().step_cb(optimizers, step)
@@ -214,7 +224,7 @@ class RegSplatfactoModel(SplatfactoModel):
         c2w = torch.linalg.inv(w2c)
         pts = pts @ c2w[:3, :3].T + c2w[:3, 3]
         acc = losses.chamfer_accuracy(pts, self.lidar, cfg.chamfer_reduction)
-        lidar = self.lidar.xyz.to(self.device)
+        lidar = self.lidar.on(self.device)
         inside, u, v, z = losses.project(lidar, w2c, K, W, H)
         # LiDAR points well behind the rendered surface are hidden from this view: they would drag
         # the near surface to the far one. Points where nothing is rendered yet stay.

@@ -47,6 +47,17 @@ class RegDataset(InputDataset):
 class RegDatamanager(FullImageDatamanager[RegDataset]):
     """`FullImageDatamanager` over `RegDataset` (the generic argument picks the dataset class)."""
 
+    def _load_images(self, split, cache_images_device):
+        # nerfstudio moves only the images to the model's device when caching ("gpu" means that
+        # device); move the priors with them instead of copying them at every step.
+        data = super()._load_images(split, cache_images_device)
+        if cache_images_device == "gpu":
+            for d in data:
+                for key in ("depth_prior", "normal_prior"):
+                    if key in d:
+                        d[key] = d[key].to(self.device)
+        return data
+
 
 @dataclass
 class RegDatamanagerConfig(FullImageDatamanagerConfig):

@@ -2,7 +2,7 @@
 keyframes and the Chamfer distance between the rendered geometry and the LiDAR cloud.
 
 Chamfer (metres): every keyframe's rendered expected depth (pixels with accumulation > 0.5) is
-back-projected into the submap frame; the LiDAR cloud is restricted to points some keyframe sees
+back-projected into the submap frame (whatever frame the run trained in); the LiDAR cloud is restricted to points some keyframe sees
 (the same z-buffer test that colours the seeds). accuracy = mean distance rendered → LiDAR,
 completeness = mean distance LiDAR → rendered, chamfer = (accuracy + completeness) / 2.
 """
@@ -17,7 +17,7 @@ from nerfstudio.pipelines.base_pipeline import Pipeline
 from scipy.spatial import cKDTree
 
 from regsplatfacto.data.lidar_colours import colour_points
-from regsplatfacto.data.submap import load_submap
+from regsplatfacto.data.submap import load_submap, read_lidar
 from regsplatfacto.geometry import w2c_cv_from_c2w_gl
 from regsplatfacto.losses import points_from_depth
 
@@ -26,8 +26,15 @@ MAX_POINTS_PER_VIEW = 50_000
 
 @torch.no_grad()
 def rendered_points(pipeline: Pipeline, min_accumulation: float = 0.5, seed: int = 0) -> np.ndarray:
-    """Submap-frame points `[M, 3]` back-projected from the rendered depth of every keyframe."""
+    """Submap-frame points `[M, 3]` back-projected from the rendered depth of every keyframe (mapped
+    back through the dataparser's transform and scale, so a normalised nerfstudio-data run is
+    measured in metres too)."""
     model = pipeline.model
+    outputs = pipeline.datamanager.train_dataparser_outputs
+    T = torch.eye(4)
+    T[:3] = outputs.dataparser_transform
+    to_submap = torch.linalg.inv(T).to(model.device)
+    scale = float(outputs.dataparser_scale)
     gen = torch.Generator().manual_seed(seed)
     pts = []
     for dataset in (pipeline.datamanager.train_dataset, pipeline.datamanager.eval_dataset):
@@ -40,7 +47,8 @@ def rendered_points(pipeline: Pipeline, min_accumulation: float = 0.5, seed: int
             if len(p) > MAX_POINTS_PER_VIEW:
                 p = p[torch.randperm(len(p), generator=gen)[:MAX_POINTS_PER_VIEW].to(p.device)]
             c2w = torch.linalg.inv(w2c_cv_from_c2w_gl(cam.camera_to_worlds)[0])
-            pts.append((p @ c2w[:3, :3].T + c2w[:3, 3]).cpu().numpy())
+            p = (p @ c2w[:3, :3].T + c2w[:3, 3]) / scale
+            pts.append((p @ to_submap[:3, :3].T + to_submap[:3, 3]).cpu().numpy())
     return np.concatenate(pts) if pts else np.zeros((0, 3))
 
 
@@ -76,7 +84,7 @@ def reconstruction_metrics(pipeline: Pipeline) -> dict:
     """Table I's metrics of one trained submap (see the module docstring)."""
     data = pipeline.datamanager.config.dataparser.data
     submap = load_submap(data, check_images=False)
-    lidar = pipeline.datamanager.train_dataparser_outputs.metadata["lidar_xyz"].numpy()
+    lidar = read_lidar(submap.lidar_path)
     _, seen = colour_points(lidar, submap.keyframes)
     out = {"submap": submap.root.name, "gaussians": int(pipeline.model.num_points)}
     out.update(photometric(pipeline))

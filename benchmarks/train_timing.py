@@ -1,0 +1,147 @@
+"""Training cost and Table I metrics of nerfstudio's `splatfacto` and the regsplatfacto variants on
+one submap: wall time, ms per iteration, peak GPU memory, Gaussian count, Chamfer / PSNR / SSIM.
+
+    python -m benchmarks.train_timing --data SUBMAP --methods splatfacto regsplatfacto-lidar regsplatfacto \
+        --steps 20000 --out /tmp/runs --json timing.json
+
+`splatfacto` runs as nerfstudio ships it (nerfstudio-data parser: poses re-oriented, centred and
+scaled into [-1, 1], LiDAR seeds without colours), with two harness patches that change no
+numbers: LPIPS is built without its AlexNet download, and the seed-point PLY is read with plyfile
+instead of open3d (absent on the GPU machine). The regsplatfacto variants run as `ns-train` would
+run them. Evaluation and checkpoints are off during the timed loop (one save at the end).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from rich.console import Console
+from rich.table import Table
+
+
+def _patch_nerfstudio_for_offline_splatfacto() -> None:
+    from nerfstudio.data.dataparsers.nerfstudio_dataparser import Nerfstudio
+    from nerfstudio.models.splatfacto import SplatfactoModel
+
+    from regsplatfacto.data.ply import read_points_ply
+    from regsplatfacto.model import RegSplatfactoModel, offline_lpips
+
+    def load_points(self, ply_file_path, transform_matrix, scale_factor):
+        xyz, _ = read_points_ply(ply_file_path)
+        pts = torch.from_numpy(xyz)
+        pts = torch.cat([pts, torch.ones_like(pts[:, :1])], -1) @ transform_matrix.T * scale_factor
+        return {"points3D_xyz": pts, "points3D_rgb": torch.zeros(0, 3, dtype=torch.uint8)}
+
+    populate = SplatfactoModel.populate_modules
+
+    def populate_offline(self):
+        with offline_lpips():
+            populate(self)
+
+    Nerfstudio._load_3D_points = load_points
+    SplatfactoModel.populate_modules = populate_offline
+    SplatfactoModel.k_nearest_sklearn = RegSplatfactoModel.k_nearest_sklearn  # exact kNN without scikit-learn
+
+
+def build_config(method: str, data: Path, steps: int, out: Path):
+    if method == "splatfacto":
+        from nerfstudio.configs.method_configs import method_configs
+        from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
+
+        config = copy.deepcopy(method_configs["splatfacto"])
+        config.pipeline.datamanager.dataparser = NerfstudioDataParserConfig(
+            data=data, load_3D_points=True, eval_mode="interval", eval_interval=8
+        )
+    else:
+        from regsplatfacto.method_configs import VARIANTS
+
+        config = copy.deepcopy(VARIANTS[method].config)
+        config.pipeline.datamanager.dataparser.data = data
+    config.pipeline.datamanager.data = data
+    config.max_num_iterations = steps
+    config.steps_per_eval_image = config.steps_per_eval_batch = config.steps_per_eval_all_images = 0
+    config.steps_per_save = steps
+    config.vis = "tensorboard"
+    config.output_dir = out
+    config.machine.device_type = "cuda" if torch.cuda.is_available() else "cpu"
+    return config
+
+
+def run(method: str, data: Path, steps: int, out: Path) -> dict:
+    from nerfstudio.engine.trainer import Trainer
+
+    from reloc.eval.recon import reconstruction_metrics
+
+    config = build_config(method, data, steps, out)
+    config.set_timestamp()
+    config.save_config()
+    torch.manual_seed(config.machine.seed)
+    np.random.seed(config.machine.seed)
+    trainer: Trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    cuda = torch.cuda.is_available()
+    times: list[float] = []
+    iteration = trainer.train_iteration
+
+    def timed(step):
+        if cuda:
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        result = iteration(step)
+        if cuda:
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - t0)
+        return result
+
+    trainer.train_iteration = timed
+    if cuda:
+        torch.cuda.reset_peak_memory_stats()
+    t0 = time.perf_counter()
+    trainer.train()
+    wall = time.perf_counter() - t0
+    steady = times[len(times) // 10 :]
+    result = {
+        "method": method, "steps": steps, "wall_s": wall,
+        "ms_per_iter_median": 1e3 * statistics.median(steady), "ms_per_iter_mean": 1e3 * statistics.mean(times),
+        "peak_gpu_mem_gib": torch.cuda.max_memory_allocated() / 2**30 if cuda else None,
+        "config": str(config.get_base_dir() / "config.yml"),
+    }  # fmt: skip
+    trainer.pipeline.eval()
+    result.update(reconstruction_metrics(trainer.pipeline))
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, required=True)
+    parser.add_argument("--methods", nargs="+", default=["splatfacto", "regsplatfacto-lidar", "regsplatfacto"])
+    parser.add_argument("--steps", type=int, default=20000)
+    parser.add_argument("--out", type=Path, default=Path("/tmp/train_timing"))
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args()
+    _patch_nerfstudio_for_offline_splatfacto()
+    import regsplatfacto.method_configs  # noqa: F401  (registers the plugin before nerfstudio's registry is read)
+
+    rows = [run(m, args.data, args.steps, args.out) for m in args.methods]
+    device = torch.cuda.get_device_name() if torch.cuda.is_available() else "CPU"
+    table = Table(title=f"training on {args.data.name}, {args.steps} steps, {device}")
+    for col in ("method", "wall s", "ms/iter (median)", "peak GiB", "Gaussians", "Chamfer m", "PSNR", "SSIM"):
+        table.add_column(col, justify="right")
+    for r in rows:
+        mem = f"{r['peak_gpu_mem_gib']:.2f}" if r["peak_gpu_mem_gib"] is not None else "-"
+        table.add_row(r["method"], f"{r['wall_s']:.1f}", f"{r['ms_per_iter_median']:.2f}", mem, f"{r['gaussians']:,}",
+                      f"{r['chamfer']:.3f}", f"{r['psnr']:.2f}", f"{r['ssim']:.3f}")  # fmt: skip
+    Console(width=160).print(table)
+    if args.json:
+        args.json.write_text(json.dumps({"device": device, "torch": torch.__version__, "runs": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
