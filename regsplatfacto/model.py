@@ -17,7 +17,6 @@ import numpy as np
 import torch
 from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoModelConfig
-
 from scipy.spatial import cKDTree
 
 from regsplatfacto import losses
