@@ -44,13 +44,17 @@ def _render(scene, params, backend, mode, absgrad=True):
     return out, alpha, meta
 
 
+def _project(scene, mode):
+    return project_gaussians(
+        scene["means"], scene["quats"], scene["scales"], scene["viewmats"], scene["Ks"], scene["width"],
+        scene["height"], calc_compensations=mode == "antialiased",
+    )  # fmt: skip
+
+
 def _clamped_pixels(scene, mode) -> torch.Tensor:
     """[H, W] bool: pixels where some composited pair sits at the 0.999 alpha clamp."""
     with torch.no_grad():
-        proj = project_gaussians(
-            scene["means"], scene["quats"], scene["scales"], scene["viewmats"], scene["Ks"], scene["width"],
-            scene["height"], calc_compensations=mode == "antialiased",
-        )  # fmt: skip
+        proj = _project(scene, mode)
         opac = scene["opacities"][None] * (proj.compensations if proj.compensations is not None else 1.0)
         n = scene["means"].shape[0]
         pairs = _enumerate_pairs(
@@ -72,10 +76,7 @@ def _explain_outliers(scene, mode, out_g, out_t, alpha_g, alpha_t, tol=1e-3, max
     if not len(rows):
         return []
     with torch.no_grad():
-        proj = project_gaussians(
-            scene["means"], scene["quats"], scene["scales"], scene["viewmats"], scene["Ks"], scene["width"],
-            scene["height"], calc_compensations=mode == "antialiased",
-        )  # fmt: skip
+        proj = _project(scene, mode)
         opac = scene["opacities"] * (proj.compensations[0] if proj.compensations is not None else 1.0)
         report = []
         for i, j in zip(rows[:max_pixels].tolist(), cols[:max_pixels].tolist()):

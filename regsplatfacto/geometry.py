@@ -75,6 +75,20 @@ def yaw_pitch_roll_matrix(yaw: float, pitch: float, roll: float) -> np.ndarray:
     return Rz @ Ry @ Rx
 
 
+def project_points(points: np.ndarray, c2w_cv: np.ndarray, K: np.ndarray, width: int, height: int,
+                   near: float = 0.1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`(inside [N] bool, u [N], v [N], z [N])`: pixel coordinates and z-depth of world points
+    `[N, 3]` in a camera (camera-to-world, OpenCV axes); inside = in front (z > near) and in the image.
+    u, v are -1 behind the camera."""
+    pc = (points - c2w_cv[:3, 3]) @ c2w_cv[:3, :3]
+    z = pc[:, 2]
+    front = z > near
+    u, v = np.full(len(z), -1.0), np.full(len(z), -1.0)
+    u[front] = K[0, 0] * pc[front, 0] / z[front] + K[0, 2]
+    v[front] = K[1, 1] * pc[front, 1] / z[front] + K[1, 2]
+    return front & (u >= 0) & (u < width) & (v >= 0) & (v < height), u, v, z
+
+
 # Body (x forward, y left, z up) → OpenCV camera looking along the body's x: the camera's
 # z (forward) = body x, camera x (right) = -body y, camera y (down) = -body z.
 R_BODY_CAM_CV = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])

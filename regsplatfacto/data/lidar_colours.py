@@ -6,7 +6,7 @@ import numpy as np
 from PIL import Image
 
 from regsplatfacto.data.submap import Keyframe
-from regsplatfacto.geometry import c2w_cv_from_gl
+from regsplatfacto.geometry import c2w_cv_from_gl, project_points
 
 CELL_PX = 4  # z-buffer cell size for the visibility test
 
@@ -20,16 +20,8 @@ def colour_points(xyz: np.ndarray, keyframes: list[Keyframe]) -> tuple[np.ndarra
     best_z = np.full(n, np.inf)
     rgb = np.zeros((n, 3), np.uint8)
     for kf in keyframes:
-        c2w = c2w_cv_from_gl(kf.c2w_gl)
-        pc = (xyz - c2w[:3, 3]) @ c2w[:3, :3]
-        z = pc[:, 2]
-        front = z > 0.1
         intr = kf.intrinsics
-        u = np.full(n, -1.0)
-        v = np.full(n, -1.0)
-        u[front] = intr.fx * pc[front, 0] / z[front] + intr.cx
-        v[front] = intr.fy * pc[front, 1] / z[front] + intr.cy
-        inside = front & (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
+        inside, u, v, z = project_points(xyz, c2w_cv_from_gl(kf.c2w_gl), intr.K(), intr.width, intr.height)
         if not inside.any():
             continue
         idx = np.flatnonzero(inside)

@@ -16,7 +16,7 @@ import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from regsplatfacto.data.submap import Intrinsics
-from regsplatfacto.geometry import c2w_gl_from_cv, invert_rigid, rigid
+from regsplatfacto.geometry import c2w_gl_from_cv, invert_rigid, rigid, yaw_pitch_roll_matrix
 from reloc.world.albedo import Albedo
 from reloc.world.boulders import place_boulders
 from reloc.world.config import WorldConfig, to_dict
@@ -122,6 +122,7 @@ def generate_world(cfg: WorldConfig, out: Path, preset: str | None = None) -> di
     albedo = Albedo(cfg.albedo)
     lap("scene")
 
+    scan_idx = spaced_indices(mapping, cfg.rover.lidar_spacing)
     submaps, viewpoints, kf_rows = [], [], []
     with _progress() as progress:
         task = progress.add_task("rendering keyframes", total=len(kf_idx))
@@ -130,9 +131,7 @@ def generate_world(cfg: WorldConfig, out: Path, preset: str | None = None) -> di
             members = np.flatnonzero(sub_of_kf == sid)
             first = kf_idx[members[0]]
             body0 = rover.body_to_world(mapping.xy[first], heading[first], s_map[first])
-            T_world_submap = rigid(np.array([[np.cos(heading[first]), -np.sin(heading[first]), 0.0],
-                                             [np.sin(heading[first]), np.cos(heading[first]), 0.0],
-                                             [0.0, 0.0, 1.0]]), body0[:3, 3])  # fmt: skip
+            T_world_submap = rigid(yaw_pitch_roll_matrix(heading[first], 0.0, 0.0), body0[:3, 3])
             T_submap_world = invert_rigid(T_world_submap)
             root = out / name
             frames = []
@@ -150,7 +149,7 @@ def generate_world(cfg: WorldConfig, out: Path, preset: str | None = None) -> di
                 progress.advance(task)
             # LiDAR scans driven while this submap's keyframes were taken, aggregated in its frame.
             s_lo, s_hi = s_map[first] - 0.5 * cfg.rover.keyframe_distance, s_map[kf_idx[members[-1]]] + 0.5 * cfg.rover.keyframe_distance
-            scans = [i for i in spaced_indices(mapping, cfg.rover.lidar_spacing) if s_lo <= s_map[i] < s_hi]
+            scans = [i for i in scan_idx if s_lo <= s_map[i] < s_hi]
             pts = [scan(scene, rover.lidar_to_world(c2w), cfg.lidar, np.random.default_rng([lidar_seed, int(i)]))
                    for i, c2w in zip(scans, rover.poses_at(mapping, np.asarray(scans)))]  # fmt: skip
             cloud_world = voxel_downsample(np.concatenate(pts), cfg.lidar.voxel_m)

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from regsplatfacto.geometry import project_points
 from reloc.world.render import TerrainScene, pixel_rays
 
 
@@ -43,13 +44,8 @@ def query_points(c2w_cv, K, depth, near, far, samples=24) -> np.ndarray:
 
 def seen_by(scene: TerrainScene, points: np.ndarray, vp: Viewpoint, max_range: float) -> np.ndarray:
     """Whether each world point `[M, 3]` is visible in viewpoint `vp` (within `max_range` metres)."""
-    R, C = vp.c2w_cv[:3, :3], vp.c2w_cv[:3, 3]
-    pc = (points - C) @ R
-    z = pc[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = vp.K[0, 0] * pc[:, 0] / z + vp.K[0, 2]
-        v = vp.K[1, 1] * pc[:, 1] / z + vp.K[1, 2]
-    ok = (z > 0.1) & (u >= 0) & (u < vp.width) & (v >= 0) & (v < vp.height)
+    C = vp.c2w_cv[:3, 3]
+    ok = project_points(points, vp.c2w_cv, vp.K, vp.width, vp.height)[0]
     ok &= np.linalg.norm(points - C, axis=1) <= max_range
     if ok.any():
         d = points[ok] - C
