@@ -50,7 +50,26 @@ def _patch_nerfstudio_for_offline_splatfacto() -> None:
     SplatfactoModel.k_nearest_sklearn = RegSplatfactoModel.k_nearest_sklearn  # exact kNN without scikit-learn
 
 
-def build_config(method: str, data: Path, steps: int, out: Path):
+def _override(config, assignments: list[str]) -> None:
+    """Apply `dotted.path=value` overrides (values parsed as Python literals, else kept as strings)."""
+    import ast
+
+    for item in assignments:
+        path, _, raw = item.partition("=")
+        *parents, name = path.split(".")
+        target = config
+        for p in parents:
+            target = getattr(target, p)
+        if not hasattr(target, name):
+            raise SystemExit(f"--set {item}: {type(target).__name__} has no field {name!r}")
+        try:
+            value = ast.literal_eval(raw)
+        except (ValueError, SyntaxError):
+            value = raw
+        setattr(target, name, value)
+
+
+def build_config(method: str, data: Path, steps: int, out: Path, overrides: list[str]):
     if method == "splatfacto":
         from nerfstudio.configs.method_configs import method_configs
         from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
@@ -71,15 +90,30 @@ def build_config(method: str, data: Path, steps: int, out: Path):
     config.vis = "tensorboard"
     config.output_dir = out
     config.machine.device_type = "cuda" if torch.cuda.is_available() else "cpu"
+    if method != "splatfacto":
+        _override(config, overrides)
     return config
 
 
-def run(method: str, data: Path, steps: int, out: Path) -> dict:
+def _profile(step: int, fn):
+    """Run `fn` under torch.profiler and print the ops that cost the most time at this step."""
+    from torch.profiler import ProfilerActivity, profile
+
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if torch.cuda.is_available() else [])
+    with profile(activities=activities) as prof:
+        result = fn()
+    key = "self_cuda_time_total" if torch.cuda.is_available() else "self_cpu_time_total"
+    print(f"--- profile of step {step} ---")
+    print(prof.key_averages().table(sort_by=key, row_limit=25, max_name_column_width=60))
+    return result
+
+
+def run(method: str, data: Path, steps: int, out: Path, overrides: list[str], profile_steps: set[int]) -> dict:
     from nerfstudio.engine.trainer import Trainer
 
     from reloc.eval.recon import reconstruction_metrics
 
-    config = build_config(method, data, steps, out)
+    config = build_config(method, data, steps, out, overrides)
     config.set_timestamp()
     config.save_config()
     torch.manual_seed(config.machine.seed)
@@ -94,7 +128,7 @@ def run(method: str, data: Path, steps: int, out: Path) -> dict:
         if cuda:
             torch.cuda.synchronize()
         t0 = time.perf_counter()
-        result = iteration(step)
+        result = _profile(step, lambda: iteration(step)) if step in profile_steps else iteration(step)
         if cuda:
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t0)
@@ -107,9 +141,11 @@ def run(method: str, data: Path, steps: int, out: Path) -> dict:
     trainer.train()
     wall = time.perf_counter() - t0
     steady = times[len(times) // 10 :]
+    bins = range(0, len(times), 500)  # the cost changes with the schedule (resolution, Chamfer, densification)
     result = {
         "method": method, "steps": steps, "wall_s": wall,
         "ms_per_iter_median": 1e3 * statistics.median(steady), "ms_per_iter_mean": 1e3 * statistics.mean(times),
+        "ms_per_iter_median_per_500": [1e3 * statistics.median(times[b : b + 500]) for b in bins],
         "peak_gpu_mem_gib": torch.cuda.max_memory_allocated() / 2**30 if cuda else None,
         "config": str(config.get_base_dir() / "config.yml"),
     }  # fmt: skip
@@ -125,11 +161,15 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20000)
     parser.add_argument("--out", type=Path, default=Path("/tmp/train_timing"))
     parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--set", nargs="*", default=[], metavar="PATH=VALUE",
+                        help="config overrides for the regsplatfacto variants, e.g. pipeline.model.chamfer_start=200")
+    parser.add_argument("--profile", nargs="*", type=int, default=[], metavar="STEP",
+                        help="print a torch.profiler table of these steps (their time is not representative)")
     args = parser.parse_args()
     _patch_nerfstudio_for_offline_splatfacto()
     import regsplatfacto.method_configs  # noqa: F401  (registers the plugin before nerfstudio's registry is read)
 
-    rows = [run(m, args.data, args.steps, args.out) for m in args.methods]
+    rows = [run(m, args.data, args.steps, args.out, args.set, set(args.profile)) for m in args.methods]
     device = torch.cuda.get_device_name() if torch.cuda.is_available() else "CPU"
     table = Table(title=f"training on {args.data.name}, {args.steps} steps, {device}")
     for col in ("method", "wall s", "ms/iter (median)", "peak GiB", "Gaussians", "Chamfer m", "PSNR", "SSIM"):

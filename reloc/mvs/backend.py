@@ -1,0 +1,45 @@
+"""What every MVS backend takes and returns (plane sweep, MVSAnywhere): one reference view and its
+source views in, a metric z-depth map and its validity mask out, at the reference's resolution."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional, Protocol
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class View:
+    """One posed keyframe as the backends see it."""
+
+    name: str
+    image: np.ndarray  # [H, W, 3] float32 RGB in [0, 1]
+    K: np.ndarray  # [3, 3] pixels, pixel centres at +0.5
+    c2w_cv: np.ndarray  # [4, 4] camera-to-submap, OpenCV camera axes, metres
+
+
+@dataclass(frozen=True)
+class SceneBounds:
+    """What the submap's LiDAR says about the scene in a reference view (reloc.mvs.bounds)."""
+
+    near: float  # z-depth range, metres
+    far: float
+    ground_normal_cv: Optional[np.ndarray] = None  # [3] unit normal of the ground plane fitted to the in-view
+    # LiDAR, reference camera frame (OpenCV), pointing from the camera down into the ground
+    ground_offsets: Optional[tuple[float, float]] = None  # camera-to-plane distances along that normal, metres
+
+
+@dataclass(frozen=True)
+class DepthPrediction:
+    depth: np.ndarray  # [H, W] float32 z-depth in metres along the reference's OpenCV z axis; 0 = invalid
+    valid: np.ndarray  # [H, W] bool
+
+
+class MVSBackend(Protocol):
+    name: str
+
+    def predict(self, ref: View, sources: list[View], bounds: Optional[SceneBounds]) -> DepthPrediction:
+        """Depth of `ref` from `sources` (best first). `bounds` from the submap's LiDAR, when it has
+        one; backends that find their own depth range may ignore it."""
+        ...
