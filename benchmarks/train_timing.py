@@ -108,7 +108,8 @@ def _profile(step: int, fn):
     return result
 
 
-def run(method: str, data: Path, steps: int, out: Path, overrides: list[str], profile_steps: set[int]) -> dict:
+def run(method: str, data: Path, steps: int, out: Path, overrides: list[str], profile_steps: set[int],
+        partial: Path | None = None) -> dict:
     from nerfstudio.engine.trainer import Trainer
 
     from reloc.eval.recon import reconstruction_metrics
@@ -132,6 +133,10 @@ def run(method: str, data: Path, steps: int, out: Path, overrides: list[str], pr
         if cuda:
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t0)
+        if partial is not None and len(times) % 1000 == 0:  # survives a run cut short by a time limit
+            per_500 = [1e3 * statistics.median(times[b : b + 500]) for b in range(0, len(times), 500)]
+            partial.write_text(json.dumps({"method": method, "steps_done": len(times), "ms_per_iter_median_per_500": per_500,
+                                           "gaussians": int(trainer.pipeline.model.means.shape[0])}))  # fmt: skip
         return result
 
     trainer.train_iteration = timed
@@ -163,13 +168,14 @@ def main() -> None:
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--set", nargs="*", default=[], metavar="PATH=VALUE",
                         help="config overrides for the regsplatfacto variants, e.g. pipeline.model.chamfer_start=200")
+    parser.add_argument("--partial", type=Path, default=None, help="timings so far, rewritten every 1000 steps")
     parser.add_argument("--profile", nargs="*", type=int, default=[], metavar="STEP",
                         help="print a torch.profiler table of these steps (their time is not representative)")
     args = parser.parse_args()
     _patch_nerfstudio_for_offline_splatfacto()
     import regsplatfacto.method_configs  # noqa: F401  (registers the plugin before nerfstudio's registry is read)
 
-    rows = [run(m, args.data, args.steps, args.out, args.set, set(args.profile)) for m in args.methods]
+    rows = [run(m, args.data, args.steps, args.out, args.set, set(args.profile), args.partial) for m in args.methods]
     device = torch.cuda.get_device_name() if torch.cuda.is_available() else "CPU"
     table = Table(title=f"training on {args.data.name}, {args.steps} steps, {device}")
     for col in ("method", "wall s", "ms/iter (median)", "peak GiB", "Gaussians", "Chamfer m", "PSNR", "SSIM"):

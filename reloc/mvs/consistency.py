@@ -17,8 +17,9 @@ import torch
 
 @dataclass(frozen=True)
 class ConsistencyConfig:
-    min_views: int = 2
-    """Neighbours that must agree."""
+    min_views: int = 1
+    """Neighbours that must agree. 1 with the plane sweep's speckle filter keeps ~1.5x the pixels
+    of 2 at a similar AbsRel on the synthetic worlds (docs/benchmarks.md)."""
     max_reprojection_px: float = 1.0
     """Round-trip pixel distance, at the reference's resolution."""
     max_relative_depth: float = 0.05

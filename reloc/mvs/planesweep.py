@@ -12,7 +12,9 @@ For a reference view and its sources:
 6. winner-takes-all on the aggregated costs, then a parabola through the matching costs of the
    neighbouring planes (sub-plane refinement);
 7. rejection of pixels whose own matching cost at the chosen depth is poor, of textureless
-   reference patches, and of depths stuck at the sweep's ends.
+   reference patches, of depths stuck at the sweep's ends, and of speckles: small connected
+   regions whose depth jumps from their surroundings (OpenCV's `filterSpeckles`, as stereo SGM
+   pipelines do; on the synthetic worlds this removes most gross errors).
 The multi-view geometric-consistency filter runs afterwards over a whole submap
 (`reloc.mvs.consistency`), since it needs the neighbours' depths.
 """
@@ -22,6 +24,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Optional
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -41,14 +44,19 @@ class PlaneSweepConfig:
     """SGM penalty for a change of one plane between neighbours (cost units: 1 - ZNCC)."""
     sgm_p2: float = 0.6
     """SGM penalty for a larger jump (depth discontinuities)."""
-    max_cost: float = 0.5
-    """Keep a pixel only if its best-k cost at the chosen depth is below this (ZNCC above 0.5)."""
+    max_cost: float = 0.6
+    """Keep a pixel only if its best-k cost at the chosen depth is below this (ZNCC above 0.4)."""
     min_std: float = 0.01
     """Reference patches with a grey-value standard deviation below this (images in [0, 1]) are
     textureless: no depth there."""
     max_side: int = 0
     """Sweep at a reduced resolution whose long side is at most this (0: full resolution); the
     depth is upsampled back to the reference's size."""
+    speckle_size: float = 0.01
+    """Connected regions (neighbours within `speckle_max_diff` planes) smaller than this share of
+    the image are removed (0 disables)."""
+    speckle_max_diff: float = 2.0
+    """In planes of the fronto-parallel sweep."""
     ground_planes: bool = True
     """Also sweep planes parallel to the LiDAR ground plane (multi-direction sweep, Gallup et al.,
     CVPR 2007) and keep, per pixel, the family with the lower aggregated cost: oblique ground seen
@@ -174,10 +182,22 @@ class PlaneSweepBackend:
         _, depth, match, ok = best
         std = (_box(grey_ref**2, cfg.window) - _box(grey_ref, cfg.window) ** 2).clamp_min(0).sqrt()[0, 0]
         valid = ok & (match < cfg.max_cost) & (std > cfg.min_std)
+        if cfg.speckle_size > 0:
+            valid &= self._not_speckle(depth, valid, bounds)
         depth = torch.where(valid, depth, torch.zeros_like(depth))
         if (h, w) != (H, W):
             depth, valid = _upsample(depth, valid, (H, W))
         return DepthPrediction(depth.cpu().numpy().astype(np.float32), valid.cpu().numpy())
+
+    def _not_speckle(self, depth: torch.Tensor, valid: torch.Tensor, bounds: SceneBounds) -> torch.Tensor:
+        """False on the pixels of connected regions smaller than `speckle_size` of the image."""
+        cfg = self.config
+        q_near, q_far = 1.0 / bounds.near, 1.0 / bounds.far
+        label = (1.0 / depth.clamp_min(1e-9) - q_far) / (q_near - q_far) * (cfg.num_planes - 1)
+        fixed = torch.where(valid, 1 + 16 * label, torch.zeros_like(label)).round().cpu().numpy().astype(np.int16)
+        size = int(cfg.speckle_size * depth.numel())
+        cv2.filterSpeckles(fixed, 0, size, int(16 * cfg.speckle_max_diff))  # in place; 0 = removed
+        return torch.from_numpy(fixed > 0).to(depth.device)
 
     def _cost_volume(self, grey_ref, rays, c2w_ref, along, q, bounds, src_imgs, src_K, src_c2w) -> torch.Tensor:
         """Best-k mean of the per-source 1 - ZNCC for the planes n . X = 1 / q_i, `[D, h, w]`; NaN
