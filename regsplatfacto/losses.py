@@ -126,33 +126,48 @@ class LidarCloud:
         return idx
 
 
-def _reduce(d: Tensor, reduction: str) -> Tensor:
-    if reduction == "mean":
-        return d.mean()
-    if reduction == "sum":
-        return d.sum()
-    raise ValueError(f"unknown reduction {reduction!r}; expected 'mean' or 'sum'")
+def _reduce(d: Tensor, reduction: str, weights: Tensor | None = None) -> Tensor:
+    """Mean or sum of `d [M]` over the entries whose `weights` (bool `[M]`) are set (all if None)."""
+    if reduction not in ("mean", "sum"):
+        raise ValueError(f"unknown reduction {reduction!r}; expected 'mean' or 'sum'")
+    if weights is None:
+        return d.mean() if reduction == "mean" else d.sum()
+    w = weights.to(d.dtype)
+    total = (d * w).sum()
+    return total / w.sum().clamp_min(1) if reduction == "mean" else total
 
 
-def chamfer_accuracy(points: Tensor, lidar: LidarCloud, reduction: str = "mean") -> Tensor:
+def chamfer_accuracy(points: Tensor, lidar: LidarCloud, reduction: str = "mean", weights: Tensor | None = None) -> Tensor:
     """L_acc: distance from each rendered point `[M, 3]` to its nearest LiDAR point, averaged (or
-    summed). The match is fixed (KD-tree, no gradient); the distance is differentiable in `points`."""
+    summed) over the points whose `weights` (bool `[M]`, from `sample_where`) are set. The match is
+    fixed (no gradient); the distance is differentiable in `points`."""
     if len(points) == 0:
         return points.sum() * 0
-    return _reduce((points - lidar.nearest(points)).norm(dim=-1), reduction)
+    if weights is not None:  # unset entries are placeholders: match them cheaply (to a cloud point)
+        points = torch.where(weights[:, None], points, lidar.on(points.device)[:1])
+    return _reduce((points - lidar.nearest(points)).norm(dim=-1), reduction, weights)
 
 
-def chamfer_completeness(lidar_points: Tensor, points: Tensor, reduction: str = "mean") -> Tensor:
+def chamfer_completeness(lidar_points: Tensor, points: Tensor, reduction: str = "mean",
+                         lidar_weights: Tensor | None = None, point_weights: Tensor | None = None) -> Tensor:
     """L_comp: distance from each LiDAR point `[K, 3]` to its nearest rendered point `[M, 3]`,
-    averaged (or summed), differentiable in `points` (the match is found without gradient)."""
+    averaged (or summed) over the LiDAR points whose `lidar_weights` are set, matched only to the
+    rendered points whose `point_weights` are set; differentiable in `points` (the match is found
+    without gradient)."""
     if len(lidar_points) == 0 or len(points) == 0:
         return points.sum() * 0
     with torch.no_grad():
-        if points.is_cuda:
-            idx = torch.cdist(lidar_points, points).argmin(dim=1)
+        if points.is_cuda:  # no host sync: placeholders are moved out of reach instead of dropped
+            far = torch.full_like(points, 1e6)
+            candidates = points if point_weights is None else torch.where(point_weights[:, None], points, far)
+            idx = torch.cdist(lidar_points, candidates).argmin(dim=1)
         else:
-            idx = torch.from_numpy(cKDTree(points.detach().numpy()).query(lidar_points.detach().numpy())[1])
-    return _reduce((lidar_points - points[idx]).norm(dim=-1), reduction)
+            keep = torch.arange(len(points)) if point_weights is None else point_weights.nonzero()[:, 0]
+            if len(keep) == 0:
+                return points.sum() * 0
+            idx = keep[cKDTree(points[keep].detach().numpy()).query(lidar_points.detach().numpy())[1]]
+    loss = _reduce((lidar_points - points[idx]).norm(dim=-1), reduction, lidar_weights)
+    return loss if point_weights is None else torch.where(point_weights.any(), loss, loss * 0)
 
 
 def project(points: Tensor, w2c_cv: Tensor, K: Tensor, width: int, height: int, near: float = 0.1):
@@ -176,12 +191,15 @@ def chamfer_weight(step: int, start: int = 2000, end: int = 8000, final: float =
     return final * (step - start) / (end - start)
 
 
-def subsample(n: int, k: int, device=None) -> Tensor:
-    """Indices of up to `k` of `n` items: all of them when `n <= k`, else `k` drawn uniformly
-    (with replacement: drawn on the device, no host sync; repeats are rare and harmless here)."""
-    if n <= k:
-        return torch.arange(n, device=device)
-    return torch.randint(0, n, (k,), device=device)
+def sample_where(mask: Tensor, k: int) -> tuple[Tensor, Tensor]:
+    """`k` indices into a boolean `mask [N]`, drawn uniformly without replacement among its True
+    entries, and which of them are True `[k]` (all of them unless fewer than `k` are; the rest are
+    placeholders to be masked out). Fixed-size, so it needs no host sync on a GPU, unlike boolean
+    indexing."""
+    k = min(k, mask.numel())
+    key = torch.rand(mask.shape, device=mask.device) + mask.to(torch.float32)  # True entries rank first
+    idx = key.topk(k, sorted=False).indices
+    return idx, mask[idx]
 
 
 def masked_mean_pool(values: Tensor, valid: Tensor, factor: int) -> tuple[Tensor, Tensor]:

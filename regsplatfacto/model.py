@@ -216,22 +216,21 @@ class RegSplatfactoModel(SplatfactoModel):
 
     def chamfer(self, depth, covered, K, w2c, H, W) -> torch.Tensor:
         """Symmetric Chamfer between the rendered-depth points of this view and the LiDAR cloud:
-        accuracy (rendered → LiDAR) + lambda_comp x completeness (in-view LiDAR → rendered)."""
+        accuracy (rendered → LiDAR) + lambda_comp x completeness (in-view LiDAR → rendered).
+        Samples are fixed-size with masks (`losses.sample_where`): no host sync on a GPU."""
         cfg = self.config
-        pts = losses.points_from_depth(depth, K)[covered[..., 0]]
-        pts = pts[losses.subsample(len(pts), cfg.chamfer_samples, device=pts.device)]
-        c2w = torch.linalg.inv(w2c)
-        pts = pts @ c2w[:3, :3].T + c2w[:3, 3]
-        acc = losses.chamfer_accuracy(pts, self.lidar, cfg.chamfer_reduction)
+        pick, pick_ok = losses.sample_where(covered.reshape(-1), cfg.chamfer_samples)
+        R = w2c[:3, :3].T  # camera-to-submap rotation
+        pts = losses.points_from_depth(depth, K).reshape(-1, 3)[pick] @ R.T - R @ w2c[:3, 3]
+        acc = losses.chamfer_accuracy(pts, self.lidar, cfg.chamfer_reduction, pick_ok)
         lidar = self.lidar.on(self.device)
         inside, u, v, z = losses.project(lidar, w2c, K, W, H)
         # LiDAR points well behind the rendered surface are hidden from this view: they would drag
         # the near surface to the far one. Points where nothing is rendered yet stay.
         d = depth.detach()[v, u, 0]
         seen = inside & (~covered[v, u, 0] | (z <= 1.2 * d + 0.3))
-        lidar = lidar[seen]
-        lidar = lidar[losses.subsample(len(lidar), cfg.chamfer_samples, device=lidar.device)]
-        comp = losses.chamfer_completeness(lidar, pts, cfg.chamfer_reduction)
+        lidar_pick, lidar_ok = losses.sample_where(seen, cfg.chamfer_samples)
+        comp = losses.chamfer_completeness(lidar[lidar_pick], pts, cfg.chamfer_reduction, lidar_ok, pick_ok)
         return acc + cfg.completeness_weight * comp
 
     def get_metrics_dict(self, outputs, batch) -> Dict[str, torch.Tensor]:

@@ -65,6 +65,37 @@ def test_chamfer_terms_and_their_gradients():
     assert pts2.grad[1].abs().sum() == 0, "the far rendered point is nobody's nearest"
 
 
+def test_masked_chamfer_terms_ignore_placeholders():
+    """With `weights`, unset entries change neither the value nor the matches (the fixed-size,
+    sync-free form the model uses): the same numbers as on the kept entries alone."""
+    lidar = losses.LidarCloud(torch.tensor([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]]))
+    pts = torch.tensor([[0.0, 3.0, 4.0], [9.0, 0.0, 0.0], [0.0, 0.0, 0.5]])  # the last is a placeholder
+    w = torch.tensor([True, True, False])
+    for reduction, expected in (("mean", 3.0), ("sum", 6.0)):
+        assert losses.chamfer_accuracy(pts, lidar, reduction, w).item() == pytest.approx(expected)
+    # completeness: LiDAR point 0 must not match the placeholder at 0.5 m; LiDAR point 1 is unset
+    lidar_w = torch.tensor([True, False])
+    comp = losses.chamfer_completeness(lidar.xyz, pts, "sum", lidar_w, w)
+    assert comp.item() == pytest.approx(5.0)
+    none = losses.chamfer_completeness(lidar.xyz, pts, "sum", lidar_w, torch.zeros(3, dtype=torch.bool))
+    assert none.item() == 0.0
+
+
+def test_sample_where_draws_true_entries_uniformly_without_replacement():
+    torch.manual_seed(0)
+    mask = torch.zeros(1000, dtype=torch.bool)
+    mask[::4] = True  # 250 true entries
+    idx, ok = losses.sample_where(mask, 100)
+    assert idx.shape == (100,) and ok.all() and mask[idx].all() and len(set(idx.tolist())) == 100
+    idx, ok = losses.sample_where(mask, 400)  # more asked than there are: all 250, then placeholders
+    assert ok.sum() == 250 and set(idx[ok].tolist()) == set(mask.nonzero()[:, 0].tolist())
+    counts = torch.zeros(1000)
+    for _ in range(400):
+        counts[losses.sample_where(mask, 50)[0]] += 1
+    true_counts = counts[mask]  # each true entry drawn with probability 50/250 per round: 80 expected
+    assert counts[~mask].sum() == 0 and true_counts.mean() == pytest.approx(80.0) and true_counts.std() < 15
+
+
 def test_chamfer_weight_schedule():
     w = [losses.chamfer_weight(s, 2000, 8000, 5e-5) for s in (0, 1999, 2000, 5000, 8000, 20000)]
     assert w == pytest.approx([0.0, 0.0, 0.0, 2.5e-5, 5e-5, 5e-5])

@@ -1,0 +1,52 @@
+"""Indexing a map: one global descriptor per keyframe of every submap, into a `FrameIndex`."""
+
+from __future__ import annotations
+
+import platform
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+import faiss
+import torch
+from rich.progress import Progress
+
+from regsplatfacto.data.submap import load_submap
+from reloc.mapdata import load_map
+from reloc.retrieval.descriptors import GlobalDescriptor
+from reloc.retrieval.index import FrameId, FrameIndex, IndexConfig
+
+
+def default_index_dir(map_root: Path, descriptor: str) -> Path:
+    return Path(map_root) / "retrieval" / descriptor
+
+
+def map_keyframes(map_root: Path) -> tuple[list[FrameId], list[Path]]:
+    """Every keyframe of every submap in map.json order: (ids, image files)."""
+    root = Path(map_root)
+    ids, paths = [], []
+    for entry in load_map(root):
+        for kf in load_submap(entry.path, check_images=False).keyframes:
+            ids.append(FrameId(entry.name, kf.name, str(kf.image_path.relative_to(root))))
+            paths.append(kf.image_path)
+    return ids, paths
+
+
+def index_map(map_root: Path, descriptor: GlobalDescriptor, config: IndexConfig = IndexConfig(),
+              batch_size: int = 16) -> FrameIndex:  # fmt: skip
+    """Describe all keyframes of the map at `map_root` and index them; meta records how."""
+    ids, paths = map_keyframes(map_root)
+    start = time.perf_counter()
+    with Progress() as progress:
+        descriptors = descriptor.describe(paths, batch_size, progress)
+    describe_s = time.perf_counter() - start
+    index = FrameIndex.build(descriptors, ids, config, {
+        **descriptor.settings(),
+        "map": str(Path(map_root).resolve()),
+        "submaps": len({i.submap for i in ids}),
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "describe_seconds": round(describe_s, 3),
+        "versions": {"faiss": faiss.__version__, "torch": torch.__version__, "python": platform.python_version()},
+    })  # fmt: skip
+    index.meta["build_seconds"] = round(time.perf_counter() - start, 3)
+    return index
