@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from regsplatfacto.losses import points_from_depth
+
 
 @dataclass(frozen=True)
 class ConsistencyConfig:
@@ -28,11 +30,7 @@ class ConsistencyConfig:
 
 def _lift(depth: torch.Tensor, K: torch.Tensor, c2w_cv: torch.Tensor) -> torch.Tensor:
     """Submap-frame points `[H, W, 3]` of a z-depth map `[H, W]`; pixel centres at +0.5."""
-    h, w = depth.shape
-    v, u = torch.meshgrid(torch.arange(h, dtype=depth.dtype) + 0.5, torch.arange(w, dtype=depth.dtype) + 0.5,
-                          indexing="ij")  # fmt: skip
-    cam = torch.stack([(u - K[0, 2]) / K[0, 0] * depth, (v - K[1, 2]) / K[1, 1] * depth, depth], -1)
-    return cam @ c2w_cv[:3, :3].T + c2w_cv[:3, 3]
+    return points_from_depth(depth[..., None], K) @ c2w_cv[:3, :3].T + c2w_cv[:3, 3]
 
 
 def _project(points: torch.Tensor, K: torch.Tensor, c2w_cv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
