@@ -43,3 +43,13 @@ class MVSBackend(Protocol):
         """Depth of `ref` from `sources` (best first). `bounds` from the submap's LiDAR, when it has
         one; backends that find their own depth range may ignore it."""
         ...
+
+
+def scale_intrinsics(K: np.ndarray, from_size: tuple[int, int], to_size: tuple[int, int]) -> np.ndarray:
+    """K `[3, 3]` of an image of `from_size` (w, h) for the same image resampled to `to_size`.
+
+    With pixel centres at +0.5 (ours and MVSA's), resampling with `align_corners=False` maps the
+    continuous pixel coordinate x to x * (w' / w), so rows 0 and 1 of K scale and nothing shifts.
+    """
+    sx, sy = to_size[0] / from_size[0], to_size[1] / from_size[1]
+    return np.diag([sx, sy, 1.0]) @ np.asarray(K, dtype=np.float64)

@@ -73,7 +73,7 @@ import torch
 import torch.nn.functional as F
 import torch.utils.model_zoo
 
-from reloc.mvs.backend import DepthPrediction, SceneBounds, View
+from reloc.mvs.backend import DepthPrediction, SceneBounds, View, scale_intrinsics
 
 ENV_CHECKPOINT = "RELOC_MVSA_CHECKPOINT"
 ENV_CONFIG = "RELOC_MVSA_CONFIG"
@@ -122,16 +122,6 @@ def image_size_of(view: View) -> tuple[int, int]:
     """(width, height) of a view's image."""
     h, w = view.image.shape[:2]
     return int(w), int(h)
-
-
-def scale_intrinsics(K: np.ndarray, from_size: tuple[int, int], to_size: tuple[int, int]) -> np.ndarray:
-    """K `[3, 3]` of an image of `from_size` (w, h) for the same image resampled to `to_size`.
-
-    With pixel centres at +0.5 (ours and MVSA's), resampling with `align_corners=False` maps the
-    continuous pixel coordinate x to x * (w' / w), so rows 0 and 1 of K scale and nothing shifts.
-    """
-    sx, sy = to_size[0] / from_size[0], to_size[1] / from_size[1]
-    return np.diag([sx, sy, 1.0]) @ np.asarray(K, dtype=np.float64)
 
 
 def matching_intrinsics(

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from reloc.mvs.backend import DepthPrediction, SceneBounds, View
+from reloc.mvs.backend import DepthPrediction, SceneBounds, View, scale_intrinsics
 
 
 @dataclass(frozen=True)
@@ -72,11 +72,6 @@ def _grey(image: np.ndarray, size: tuple[int, int], device) -> torch.Tensor:
     t = torch.from_numpy(np.ascontiguousarray(image, dtype=np.float32)).to(device)
     g = (t @ torch.tensor([0.299, 0.587, 0.114], device=device))[None, None]
     return g if g.shape[-2:] == size else F.interpolate(g, size=size, mode="area")
-
-
-def _scaled_K(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
-    """Intrinsics of an image resized by (sx, sy); exact for the pixel-centre-at-+0.5 convention."""
-    return np.diag([sx, sy, 1.0]) @ K
 
 
 def _box(x: torch.Tensor, k: int) -> torch.Tensor:
@@ -134,14 +129,14 @@ class PlaneSweepBackend:
         H, W = ref.image.shape[:2]
         s = min(1.0, cfg.max_side / max(H, W)) if cfg.max_side else 1.0
         h, w = max(1, round(H * s)), max(1, round(W * s))
-        K_ref = _scaled_K(ref.K, w / W, h / H)
+        K_ref = scale_intrinsics(ref.K, (W, H), (w, h))
         grey_ref = _grey(ref.image, (h, w), dev)
         src_imgs, src_K = [], []
         for v in sources:
             Hs, Ws = v.image.shape[:2]
             hs, ws = max(1, round(Hs * s)), max(1, round(Ws * s))
             src_imgs.append(_grey(v.image, (hs, ws), dev))
-            src_K.append(_scaled_K(v.K, ws / Ws, hs / Hs))
+            src_K.append(scale_intrinsics(v.K, (Ws, Hs), (ws, hs)))
         vv, uu = torch.meshgrid(torch.arange(h, device=dev) + 0.5, torch.arange(w, device=dev) + 0.5, indexing="ij")
         pix = torch.stack([uu, vv, torch.ones_like(uu)]).reshape(3, -1).double()
         rays = torch.linalg.inv(torch.from_numpy(K_ref).to(dev)) @ pix  # [3, P] reference camera, z = 1
