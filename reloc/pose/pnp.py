@@ -1,0 +1,146 @@
+"""PnP baseline (issue #7): match a query image against retrieved keyframes, lift the keyframes'
+keypoints to 3D with their depth, pool the 2D-3D correspondences and solve RANSAC PnP with OpenCV.
+
+Frames: submap frame in metres; cameras in OpenCV axes (x right, y down, z forward); `c2w_cv` is
+camera-to-submap. Pixels are continuous coordinates with pixel centres at +0.5, the convention of
+`K` (`features` converts OpenCV keypoints on extraction). OpenCV's PnP only needs the pixels and
+`K` in one shared convention, so both are passed to it unchanged. Depth maps are z-depth in metres
+along the OpenCV camera's z, one value per pixel, 0 (or non-finite) = invalid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import NamedTuple, Optional, Sequence
+
+import cv2
+import numpy as np
+
+from regsplatfacto.geometry import invert_rigid, rigid
+
+from .features import Matcher, make_matcher
+
+
+class Reference(NamedTuple):
+    """A retrieved keyframe: image `[H, W, 3]` (float in [0, 1] or uint8), `K [3, 3]`,
+    `c2w_cv [4, 4]` camera-to-submap, `depth [H, W]` z-depth in metres (0 = invalid)."""
+
+    image: np.ndarray
+    K: np.ndarray
+    c2w_cv: np.ndarray
+    depth: np.ndarray
+
+
+@dataclass(frozen=True)
+class PnPConfig:
+    """Matcher choice and RANSAC PnP settings."""
+
+    matcher: str = "sift"
+    matcher_kwargs: dict = field(default_factory=dict)
+    reprojection_px: float = 3.0  # RANSAC inlier threshold, pixels
+    iterations: int = 2000
+    confidence: float = 0.9999
+    min_correspondences: int = 12  # below this, do not even try RANSAC
+    min_inliers: int = 12  # below this, the pose is not trusted
+
+
+@dataclass(frozen=True)
+class PnPResult:
+    """`c2w_cv [4, 4]` query camera-to-submap (None on failure, with `failure` saying why);
+    `inliers [M]` bool over the pooled correspondences; `matches_per_reference`: descriptor matches
+    per reference; `correspondences_per_reference`: those with valid depth."""
+
+    c2w_cv: Optional[np.ndarray]
+    num_inliers: int
+    num_correspondences: int
+    matches_per_reference: list[int]
+    correspondences_per_reference: list[int]
+    inliers: np.ndarray
+    failure: Optional[str] = None
+
+    @property
+    def ok(self) -> bool:
+        return self.c2w_cv is not None
+
+
+def lift_keypoints(pixels: np.ndarray, depth: np.ndarray, K: np.ndarray, c2w_cv: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """`(points [N, 3] submap frame, valid [N] bool)` for pixels `[N, 2]` (centres at +0.5) of a
+    camera with depth `[H, W]`, `K` and `c2w_cv`. Depth is read at the nearest pixel (pixel i covers
+    [i, i + 1), so its index is floor(x)); outside the image or invalid depth -> valid False, point 0."""
+    h, w = depth.shape
+    col = np.floor(pixels[:, 0]).astype(np.int64)
+    row = np.floor(pixels[:, 1]).astype(np.int64)
+    inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+    z = np.zeros(len(pixels))
+    z[inside] = depth[row[inside], col[inside]]
+    valid = inside & np.isfinite(z) & (z > 0)
+    rays = np.linalg.solve(K, np.concatenate([pixels, np.ones((len(pixels), 1))], 1).T).T  # [N, 3], z = 1
+    pc = rays * np.where(valid, z, 0.0)[:, None]
+    points = pc @ c2w_cv[:3, :3].T + c2w_cv[:3, 3]
+    points[~valid] = 0.0
+    return points, valid
+
+
+def _failure(reason: str, n: int, matches: list[int], corr: list[int]) -> PnPResult:
+    return PnPResult(None, 0, n, matches, corr, np.zeros(n, bool), reason)
+
+
+def solve_pnp(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, config: PnPConfig = PnPConfig(),
+              matches_per_reference: Sequence[int] = (), correspondences_per_reference: Sequence[int] = (),
+              ) -> PnPResult:  # fmt: skip
+    """RANSAC PnP + Levenberg-Marquardt refinement on the inliers, from submap points `[N, 3]` and
+    their query pixels `[N, 2]` (centres at +0.5, like `K [3, 3]`). Never raises on too little or
+    degenerate data: returns a result with `c2w_cv None` and a `failure` reason instead."""
+    n = len(points)
+    matches, corr = list(matches_per_reference), list(correspondences_per_reference)
+    if n < max(config.min_correspondences, 4):
+        return _failure(f"too few 2D-3D correspondences ({n} < {config.min_correspondences})", n, matches, corr)
+    obj = np.ascontiguousarray(points, np.float64)
+    img = np.ascontiguousarray(pixels, np.float64)
+    Kd = np.asarray(K, np.float64)
+    try:
+        ok, rvec, tvec, idx = cv2.solvePnPRansac(obj, img, Kd, None, iterationsCount=config.iterations,
+                                                 reprojectionError=config.reprojection_px,
+                                                 confidence=config.confidence, flags=cv2.SOLVEPNP_EPNP)  # fmt: skip
+    except cv2.error as e:
+        return _failure(f"solvePnPRansac failed: {e.msg}", n, matches, corr)
+    if not ok or idx is None:
+        return _failure("RANSAC found no pose", n, matches, corr)
+    inliers = np.zeros(n, bool)
+    inliers[idx.ravel()] = True
+    if inliers.sum() < config.min_inliers:
+        return PnPResult(None, int(inliers.sum()), n, matches, corr, inliers,
+                         f"too few RANSAC inliers ({int(inliers.sum())} < {config.min_inliers})")  # fmt: skip
+    rvec, tvec = cv2.solvePnPRefineLM(obj[inliers], img[inliers], Kd, None, rvec, tvec)
+    # OpenCV returns world(submap)-to-camera: x_cam = R x_world + t; invert to camera-to-submap.
+    w2c = rigid(cv2.Rodrigues(rvec)[0], tvec.ravel())
+    return PnPResult(invert_rigid(w2c), int(inliers.sum()), n, matches, corr, inliers)
+
+
+def estimate_pose_pnp(query_image: np.ndarray, K_query: np.ndarray, references: Sequence[Reference],
+                      config: PnPConfig = PnPConfig(), matcher: Optional[Matcher] = None) -> PnPResult:
+    """Pose of the query camera (`c2w_cv [4, 4]`, camera-to-submap) from retrieved references
+    (`Reference` or `(image, K, c2w_cv, depth)` tuples, all in one submap frame).
+
+    The query `[H, W, 3]` is matched to every reference; each reference keypoint with valid depth is
+    lifted to the submap frame; all references' correspondences are pooled into one RANSAC PnP.
+    `matcher` overrides `config.matcher` (e.g. to reuse a loaded learned model)."""
+    matcher = matcher if matcher is not None else make_matcher(config.matcher, **config.matcher_kwargs)
+    q = matcher.extract(query_image)
+    pts3d, pts2d, n_matches, n_corr = [], [], [], []
+    for ref in references:
+        ref = Reference(*ref)
+        if ref.depth.shape != ref.image.shape[:2]:
+            raise ValueError(f"reference depth {ref.depth.shape} does not match its image {ref.image.shape[:2]}")
+        r = matcher.extract(ref.image)
+        pairs = matcher.match(q, r)
+        points, valid = lift_keypoints(r.keypoints[pairs[:, 1]], ref.depth, np.asarray(ref.K, np.float64),
+                                       np.asarray(ref.c2w_cv, np.float64))  # fmt: skip
+        pts3d.append(points[valid])
+        pts2d.append(q.keypoints[pairs[valid, 0]])
+        n_matches.append(len(pairs))
+        n_corr.append(int(valid.sum()))
+    points = np.concatenate(pts3d) if pts3d else np.zeros((0, 3))
+    pixels = np.concatenate(pts2d) if pts2d else np.zeros((0, 2))
+    return solve_pnp(points, pixels, K_query, config, n_matches, n_corr)

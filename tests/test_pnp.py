@@ -1,0 +1,119 @@
+"""PnP baseline (issue #7): pixel-centre convention of the features, depth lifting, the RANSAC PnP
+core on exact correspondences with outliers, and pose recovery of a keyframe from its neighbours."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from regsplatfacto.data.submap import load_submap
+from regsplatfacto.geometry import c2w_cv_from_gl, project_points, rigid, rotation_angle_deg, yaw_pitch_roll_matrix
+from reloc.pose.features import SiftMatcher, make_matcher
+from reloc.pose.pnp import PnPConfig, Reference, estimate_pose_pnp, lift_keypoints, solve_pnp
+
+W, H = 160, 120
+K = np.array([[150.0, 0.0, W / 2], [0.0, 150.0, H / 2], [0.0, 0.0, 1.0]])  # pixel centres at +0.5
+
+
+@pytest.fixture(scope="module")
+def small_world(tmp_path_factory):
+    """The `small` world (160x120): the `tiny` world's 96x72 images give SIFT too few matches."""
+    out = tmp_path_factory.mktemp("worlds") / "small"
+    subprocess.run([sys.executable, "-m", "reloc.cli.synth", "small", "--out", str(out)], check=True,
+                   capture_output=True)  # fmt: skip
+    return out
+
+
+def _pose() -> np.ndarray:
+    """A camera-to-submap pose (OpenCV axes) looking roughly along +x from 1.5 m up."""
+    R_body_cam = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    return rigid(yaw_pitch_roll_matrix(0.3, 0.2, -0.05) @ R_body_cam, np.array([1.0, -2.0, 1.5]))
+
+
+@pytest.mark.parametrize("upscale", [1.0, 2.0])
+def test_sift_keypoints_use_plus_half_pixel_centres(upscale):
+    # A blob centred on pixel (col 70, row 50) sits at continuous (70.5, 50.5) in our convention.
+    yy, xx = np.mgrid[0:H, 0:W] + 0.5
+    img = np.exp(-((xx - 70.5) ** 2 + (yy - 50.5) ** 2) / (2 * 3.0**2))
+    kp = SiftMatcher(upscale=upscale).extract(np.repeat(img[..., None], 3, -1)).keypoints
+    best = kp[np.argmin(np.linalg.norm(kp - [70.5, 50.5], axis=1))]
+    np.testing.assert_allclose(best, [70.5, 50.5], atol=0.05)  # OpenCV's default SIFT is 0.25 px off
+
+
+def test_lift_keypoints_inverts_projection_at_pixel_centres():
+    c2w = _pose()
+    rng = np.random.default_rng(0)
+    # Pixel centres (i + 0.5) at known depths: lifting must return the exact 3D point.
+    rows, cols = np.unravel_index(rng.choice(H * W, 50, replace=False), (H, W))  # distinct pixels
+    z = rng.uniform(2.0, 20.0, 50)
+    depth = np.zeros((H, W))
+    depth[rows, cols] = z
+    pix = np.stack([cols + 0.5, rows + 0.5], 1)
+    pts, valid = lift_keypoints(pix, depth, K, c2w)
+    assert valid.all()
+    inside, u, v, zz = project_points(pts, c2w, K, W, H)
+    assert inside.all()
+    np.testing.assert_allclose(np.stack([u, v], 1), pix, atol=1e-9)
+    np.testing.assert_allclose(zz, z, atol=1e-9)
+    # Anywhere inside pixel (col, row), i.e. [col, col + 1), reads that pixel's depth.
+    pts, valid = lift_keypoints(pix[:1] + [0.49, -0.49], depth, K, c2w)
+    assert valid[0]
+    np.testing.assert_allclose(project_points(pts, c2w, K, W, H)[3], z[:1], atol=1e-9)
+    # Zero depth and points outside the image are invalid.
+    depth[rows[0], cols[0]] = 0.0
+    _, valid = lift_keypoints(np.array([pix[0], [-0.1, 3.0], [W + 0.2, 3.0]]), depth, K, c2w)
+    assert not valid.any()
+
+
+def test_solve_pnp_exact_correspondences_with_30_percent_outliers():
+    c2w = _pose()
+    rng = np.random.default_rng(1)
+    cam = np.stack([rng.uniform(-8, 8, 400), rng.uniform(-5, 5, 400), rng.uniform(4, 30, 400)], 1)
+    pts = cam @ c2w[:3, :3].T + c2w[:3, 3]
+    inside, u, v, _ = project_points(pts, c2w, K, W, H)
+    pts, pix = pts[inside], np.stack([u, v], 1)[inside]
+    n_out = int(0.3 * len(pix))
+    pix[:n_out] = rng.uniform([0, 0], [W, H], (n_out, 2))  # 30 % outliers: random pixels
+    res = solve_pnp(pts, pix, K, PnPConfig(reprojection_px=1.0))
+    assert res.ok, res.failure
+    assert np.linalg.norm(res.c2w_cv[:3, 3] - c2w[:3, 3]) < 1e-3
+    assert rotation_angle_deg(res.c2w_cv[:3, :3], c2w[:3, :3]) < 1e-3
+    assert res.num_correspondences == len(pix)
+    assert res.inliers[n_out:].all()  # every true match is an inlier
+
+
+def _reference(kf) -> Reference:
+    image = np.asarray(Image.open(kf.image_path).convert("RGB"))
+    return Reference(image, kf.intrinsics.K(), c2w_cv_from_gl(kf.c2w_gl), np.load(kf.gt_depth_path))
+
+
+@pytest.mark.parametrize("submap", ["submap_002", "submap_003"])
+def test_pnp_recovers_keyframe_pose_from_neighbours(small_world, submap):
+    kfs = load_submap(small_world / submap).keyframes
+    m = len(kfs) // 2
+    query = _reference(kfs[m])
+    # Upscaling 2x gives SIFT enough octaves on 160x120 renders.
+    config = PnPConfig(matcher_kwargs={"upscale": 2.0})
+    res = estimate_pose_pnp(query.image, query.K, [_reference(kfs[m - 1]), _reference(kfs[m + 1])], config)
+    assert res.ok, res.failure
+    assert len(res.matches_per_reference) == 2 and min(res.correspondences_per_reference) > 0
+    assert res.num_inliers >= 30
+    # Bounds: 0.3 m (the keyframes are metres apart) and 2 degrees.
+    assert np.linalg.norm(res.c2w_cv[:3, 3] - query.c2w_cv[:3, 3]) < 0.3
+    assert rotation_angle_deg(res.c2w_cv[:3, :3], query.c2w_cv[:3, :3]) < 2.0
+
+
+def test_too_few_matches_is_a_failure_result_not_an_error():
+    blank = np.zeros((H, W, 3), np.uint8)  # no texture, no keypoints
+    res = estimate_pose_pnp(blank, K, [Reference(blank, K, np.eye(4), np.ones((H, W)))])
+    assert not res.ok and res.c2w_cv is None and "too few" in res.failure
+    assert res.num_correspondences == 0 and res.matches_per_reference == [0]
+    res = solve_pnp(np.zeros((3, 3)), np.zeros((3, 2)), K)
+    assert not res.ok and "too few 2D-3D correspondences" in res.failure
+
+
+def test_unknown_matcher_name_is_a_clear_error():
+    with pytest.raises(ValueError, match="unknown matcher 'superglue'.*available: \\['sift'\\]"):
+        make_matcher("superglue")
