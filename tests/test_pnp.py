@@ -1,8 +1,6 @@
 """PnP baseline (issue #7): pixel-centre convention of the features, depth lifting, the RANSAC PnP
 core on exact correspondences with outliers, and pose recovery of a keyframe from its neighbours."""
 
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -15,15 +13,6 @@ from reloc.pose.pnp import PnPConfig, Reference, estimate_pose_pnp, lift_keypoin
 
 W, H = 160, 120
 K = np.array([[150.0, 0.0, W / 2], [0.0, 150.0, H / 2], [0.0, 0.0, 1.0]])  # pixel centres at +0.5
-
-
-@pytest.fixture(scope="module")
-def small_world(tmp_path_factory):
-    """The `small` world (160x120): the `tiny` world's 96x72 images give SIFT too few matches."""
-    out = tmp_path_factory.mktemp("worlds") / "small"
-    subprocess.run([sys.executable, "-m", "reloc.cli.synth", "small", "--out", str(out)], check=True,
-                   capture_output=True)  # fmt: skip
-    return out
 
 
 def _pose() -> np.ndarray:
