@@ -39,6 +39,7 @@ from typing import Literal, NamedTuple, Optional, Union
 import torch
 from torch import Tensor
 
+from regsplatfacto.losses import project
 from regsplatfacto.raster.projection import quat_to_rotmat
 
 PolarAxis = Union[Literal["shortest", "longest"], int]
@@ -278,7 +279,6 @@ def frustum_view_counts(
     *,
     near: float = 0.05,
     far: float = float("inf"),
-    chunk: int = 64,
 ) -> Tensor:
     """How many cameras have each Gaussian's mean inside their frustum (no occlusion test).
 
@@ -294,16 +294,12 @@ def frustum_view_counts(
     C = c2w_cv.shape[0]
     Ks = Ks.expand(C, 3, 3) if Ks.ndim == 2 else Ks
     counts = torch.zeros(means.shape[0], dtype=torch.long, device=means.device)
-    for s in range(0, C, chunk):  # loop over camera chunks, vectorised over Gaussians
-        R = c2w_cv[s : s + chunk, :3, :3].to(means.dtype)
-        t = c2w_cv[s : s + chunk, :3, 3].to(means.dtype)
-        pc = torch.einsum("cba,cnb->cna", R, means[None] - t[:, None])  # R^T (x - t), [c, N, 3]
-        z = pc[..., 2]
-        uv = torch.einsum("cab,cnb->cna", Ks[s : s + chunk].to(means.dtype), pc)
-        zs = z.clamp_min(1e-12)
-        u, v = uv[..., 0] / zs, uv[..., 1] / zs
-        ok = (z > near) & (z < far) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
-        counts += ok.sum(0)
+    for c2w, K in zip(c2w_cv.to(means.dtype), Ks.to(means.dtype)):
+        R, t = c2w[:3, :3], c2w[:3, 3]
+        w2c = torch.eye(4, dtype=means.dtype, device=means.device)
+        w2c[:3, :3], w2c[:3, 3] = R.T, -R.T @ t
+        inside, _, _, z = project(means, w2c, K, width, height, near)
+        counts += inside & (z < far)
     return counts
 
 
