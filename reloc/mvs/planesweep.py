@@ -29,6 +29,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from regsplatfacto.losses import points_from_depth
 from reloc.mvs.backend import DepthPrediction, SceneBounds, View, scale_intrinsics
 
 
@@ -137,9 +138,8 @@ class PlaneSweepBackend:
             hs, ws = max(1, round(Hs * s)), max(1, round(Ws * s))
             src_imgs.append(_grey(v.image, (hs, ws), dev))
             src_K.append(scale_intrinsics(v.K, (Ws, Hs), (ws, hs)))
-        vv, uu = torch.meshgrid(torch.arange(h, device=dev) + 0.5, torch.arange(w, device=dev) + 0.5, indexing="ij")
-        pix = torch.stack([uu, vv, torch.ones_like(uu)]).reshape(3, -1).double()
-        rays = torch.linalg.inv(torch.from_numpy(K_ref).to(dev)) @ pix  # [3, P] reference camera, z = 1
+        unit = torch.ones(h, w, 1, dtype=torch.float64, device=dev)
+        rays = points_from_depth(unit, torch.from_numpy(K_ref).to(dev)).reshape(-1, 3).T  # [3, P] ref camera, z = 1
 
         # Plane families n . X = 1 / q: fronto-parallel (n = z, q = inverse depth) and, with a
         # ground estimate, ground-parallel (q = inverse height above the plane), where flat ground
