@@ -109,7 +109,7 @@ def _profile(step: int, fn):
 
 
 def run(method: str, data: Path, steps: int, out: Path, overrides: list[str], profile_steps: set[int],
-        partial: Path | None = None) -> dict:
+        partial: Path | None = None, cprofile: Path | None = None) -> dict:
     from nerfstudio.engine.trainer import Trainer
 
     from reloc.eval.recon import reconstruction_metrics
@@ -143,7 +143,18 @@ def run(method: str, data: Path, steps: int, out: Path, overrides: list[str], pr
     if cuda:
         torch.cuda.reset_peak_memory_stats()
     t0 = time.perf_counter()
-    trainer.train()
+    if cprofile is None:
+        trainer.train()
+    else:  # host-side (Python) cost per function: where a host-bound step spends its time
+        import cProfile
+        import pstats
+
+        with cProfile.Profile() as prof:
+            trainer.train()
+        stats_path = cprofile.with_name(f"{cprofile.stem}_{method}{cprofile.suffix}")
+        prof.dump_stats(stats_path)
+        pstats.Stats(prof).sort_stats("cumulative").print_stats(40)
+        pstats.Stats(prof).sort_stats("tottime").print_stats(25)
     wall = time.perf_counter() - t0
     steady = times[len(times) // 10 :]
     bins = range(0, len(times), 500)  # the cost changes with the schedule (resolution, Chamfer, densification)
@@ -171,11 +182,14 @@ def main() -> None:
     parser.add_argument("--partial", type=Path, default=None, help="timings so far, rewritten every 1000 steps")
     parser.add_argument("--profile", nargs="*", type=int, default=[], metavar="STEP",
                         help="print a torch.profiler table of these steps (their time is not representative)")
+    parser.add_argument("--cprofile", type=Path, default=None, metavar="FILE",
+                        help="run under cProfile, print the top functions and dump FILE_<method> stats")
     args = parser.parse_args()
     _patch_nerfstudio_for_offline_splatfacto()
     import regsplatfacto.method_configs  # noqa: F401  (registers the plugin before nerfstudio's registry is read)
 
-    rows = [run(m, args.data, args.steps, args.out, args.set, set(args.profile), args.partial) for m in args.methods]
+    rows = [run(m, args.data, args.steps, args.out, args.set, set(args.profile), args.partial, args.cprofile)
+            for m in args.methods]
     device = torch.cuda.get_device_name() if torch.cuda.is_available() else "CPU"
     table = Table(title=f"training on {args.data.name}, {args.steps} steps, {device}")
     for col in ("method", "wall s", "ms/iter (median)", "peak GiB", "Gaussians", "Chamfer m", "PSNR", "SSIM"):

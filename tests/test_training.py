@@ -159,3 +159,41 @@ def test_recon_command(runs, tmp_path):
         assert r["submap"] == "submap_001" and r["lpips"] is None
         assert 0 < r["chamfer"] < 10 and 10 < r["psnr"] < 60 and 0 < r["ssim"] <= 1
     assert "Table I" in proc.stdout and "3DGS + MVSA + LiDAR + Chamfer (ours)" in proc.stdout
+
+
+def test_reloc_eval_end_to_end(runs, tmp_path):
+    """index → retrieve → reloc-eval (6DGS trained on the fly, both modes, and PnP) over two
+    variants on the tiny world: every output, a consistent summary, and a rerun that resumes."""
+    outputs = runs["regsplatfacto"].parents[3]
+    world = outputs.parent / "world"
+    ret = tmp_path / "retrieval.json"
+    for cmd in (["reloc-index", "--map", str(world), "--descriptor", "gist", "--out", str(tmp_path / "index")],
+                ["reloc-retrieve", "--map", str(world), "--queries", str(world / "queries.json"), "--index",
+                 str(tmp_path / "index"), "--out", str(ret)]):  # fmt: skip
+        proc = subprocess.run([str(BIN / cmd[0]), *cmd[1:]], capture_output=True, text=True, env=ENV)
+        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    out = tmp_path / "eval"
+    cmd = [str(BIN / "reloc-eval"), "--map", str(world), "--retrieval", str(ret), "--runs", str(outputs),
+           "--out", str(out), "--variants", "regsplatfacto", "regsplatfacto-photo", "--eval.top-k", "2",
+           "--eval.train-missing", "--eval.sixdgs.short-side", "128", "--eval.sixdgs.width", "64",
+           "--eval.sixdgs.rays.cells", "12", "--eval.sixdgs.rays.max-gaussians", "200",
+           "--eval.sixdgs-train.steps", "10"]  # fmt: skip
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=ENV)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    for name in ("summary.json", "per_query.csv", "report.md", "pose_errors_per_rank.png", "results.jsonl"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    n_queries = len(json.loads((world / "queries.json").read_text())["queries"])
+    lines = (out / "results.jsonl").read_text().splitlines()
+    assert len(lines) == 2 * 3 * n_queries  # variants x methods x queries
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["recall"]) == {"regsplatfacto", "regsplatfacto-photo"}
+    for methods in summary["recall"].values():
+        assert set(methods) == {"6dgs-improved", "6dgs-paper", "pnp"}
+        for m in methods.values():
+            assert set(m) == {"10m_15deg", "2m_10deg"} and all(0.0 <= v <= 1.0 for v in m.values())
+            assert m["2m_10deg"] <= m["10m_15deg"]
+    assert (runs["regsplatfacto"].parent / "sixdgs" / "effnet_lite0.pt").is_file()  # saved next to the checkpoint
+    # A rerun finds every record and adds none.
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=ENV)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert len((out / "results.jsonl").read_text().splitlines()) == len(lines)

@@ -1,0 +1,203 @@
+"""The relocalization evaluation loop behind `reloc-eval`: per query, its retrieved candidate
+submaps (a `reloc-retrieve` file), a pose per candidate from each method (6DGS in both modes,
+PnP against the candidate's retrieved keyframes with depth rendered from its Gaussians), errors
+in the world frame. Records go to `results.jsonl` as they are produced, one line per (variant,
+method, query); a rerun skips what is there.
+
+Runs are nerfstudio run folders `.../<submap>/<variant>/<timestamp>/config.yml`; the latest
+timestamp of each (submap, variant) is used.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Iterator, Optional
+
+import numpy as np
+import torch
+from PIL import Image
+from rich.progress import Progress
+
+from regsplatfacto.geometry import c2w_cv_from_gl
+from reloc.eval.pose_recall import pose_errors
+from reloc.mapdata import Query, SubmapEntry, load_map, load_queries
+from reloc.pose.backbone import make_backbone
+from reloc.pose.pnp import PnPConfig, Reference, estimate_pose_pnp
+from reloc.pose.scene import GaussianScene
+from reloc.pose.sixdgs import SixDGSConfig, estimate_pose
+from reloc.pose.sixdgs_train import TrainConfig, load_sixdgs, sixdgs_path, train_sixdgs, views_from_submap
+
+METHODS = ("6dgs-improved", "6dgs-paper", "pnp")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    methods: tuple[str, ...] = METHODS
+    top_k: int = 3
+    """Candidate submaps per query (from the retrieval file's ranking)."""
+    pnp_references: int = 3
+    """PnP: the candidate submap's best-retrieved keyframes matched against the query."""
+    pnp: PnPConfig = field(default_factory=PnPConfig)
+    sixdgs: SixDGSConfig = field(default_factory=SixDGSConfig)
+    """6DGS settings used when a module is missing and --train-missing is given; an existing module keeps its own."""
+    sixdgs_train: TrainConfig = field(default_factory=TrainConfig)
+    train_missing: bool = False
+    """Train missing 6DGS modules (next to the run's checkpoints) instead of failing."""
+    min_accumulation: float = 0.5
+    """PnP: rendered depth counts where the rendered opacity exceeds this."""
+    device: str = "cpu"
+
+
+def find_runs(folders: list[Path]) -> dict[tuple[str, str], Path]:
+    """`{(submap, variant): config.yml}` of the latest run of each, under `folders`."""
+    runs: dict[tuple[str, str], Path] = {}
+    for folder in folders:
+        for cfg in sorted(Path(folder).rglob("config.yml")):
+            key = (cfg.parents[2].name, cfg.parents[1].name)
+            if key not in runs or cfg.parent.name > runs[key].parent.name:
+                runs[key] = cfg
+    if not runs:
+        raise FileNotFoundError(f"no nerfstudio run (…/<submap>/<variant>/<timestamp>/config.yml) under {folders}")
+    return runs
+
+
+class _Submap:
+    """One trained (submap, variant): the pipeline, its keyframe cameras and the 6DGS module, loaded once."""
+
+    def __init__(self, run: Path, entry: SubmapEntry, cfg: EvalConfig):
+        from reloc.checkpoints import load_pipeline
+
+        self.run, self.entry, self.cfg = run, entry, cfg
+        _, self.pipeline, self.step = load_pipeline(run)
+        self.pipeline.to(cfg.device)
+        self._sixdgs = None
+        self._depth: dict[str, np.ndarray] = {}
+
+    def sixdgs(self):
+        if self._sixdgs is None:
+            path = sixdgs_path(self.run, self.cfg.sixdgs.backbone)
+            if not path.is_file() and not self.cfg.train_missing:
+                raise FileNotFoundError(f"{path}: no 6DGS module for {self.run}; run `reloc-6dgs --run {self.run}` "
+                                        "or pass --train-missing")  # fmt: skip
+            if path.is_file():
+                model = load_sixdgs(path, self.cfg.device)
+            else:
+                scene = GaussianScene.from_model(self.pipeline.model)
+                views = views_from_submap(self.entry.path)
+                backbone = make_backbone(self.cfg.sixdgs.backbone, self.cfg.sixdgs.short_side, device=self.cfg.device)
+                model = train_sixdgs(scene, views, backbone, path, self.cfg.sixdgs, self.cfg.sixdgs_train,
+                                     self.cfg.device, source={"run_config": str(self.run), "checkpoint_step": self.step})  # fmt: skip
+            self._sixdgs = (model, make_backbone(model.cfg.backbone, model.cfg.short_side, device=self.cfg.device))
+        return self._sixdgs
+
+    @torch.no_grad()
+    def reference(self, frame: str) -> Reference:
+        """Keyframe `frame` with the depth rendered from the Gaussians at its pose (0 where the
+        rendered opacity is low)."""
+        dm = self.pipeline.datamanager
+        for dataset in (dm.train_dataset, dm.eval_dataset):
+            names = [Path(p).stem for p in dataset.image_filenames]
+            if frame in names:
+                i = names.index(frame)
+                cam = dataset.cameras[i : i + 1].to(self.pipeline.model.device)
+                out = self.pipeline.model.get_outputs_for_camera(cam)
+                depth = out["depth"][..., 0] * (out["accumulation"][..., 0] > self.cfg.min_accumulation)
+                image = np.asarray(Image.open(dataset.image_filenames[i]).convert("RGB"))
+                K = cam.get_intrinsics_matrices()[0].cpu().numpy().astype(np.float64)
+                c2w_gl = np.eye(4)
+                c2w_gl[:3] = cam.camera_to_worlds[0].cpu().numpy()
+                return Reference(image, K, c2w_cv_from_gl(c2w_gl), depth.cpu().numpy().astype(np.float64))
+        raise KeyError(f"{self.run}: keyframe {frame!r} is in neither split of the run's data")
+
+
+def _records(path: Path) -> Iterator[dict]:
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            if line.strip():
+                yield json.loads(line)
+
+
+def evaluate(map_root: Path, retrieval: Path, run_folders: list[Path], out: Path, cfg: EvalConfig = EvalConfig(),
+             queries_file: Optional[Path] = None, variants: Optional[list[str]] = None) -> list[dict]:  # fmt: skip
+    """Run (or resume) the evaluation; returns every record of `out/results.jsonl`."""
+    out.mkdir(parents=True, exist_ok=True)
+    settings = {"map": str(Path(map_root).resolve()), "retrieval": str(Path(retrieval).resolve()),
+                "config": json.loads(json.dumps(asdict(cfg), default=str))}  # fmt: skip
+    settings_path = out / "eval_config.json"
+    if settings_path.is_file() and json.loads(settings_path.read_text()) != settings:
+        raise ValueError(f"{out}: holds an evaluation with other settings ({settings_path}); use another --out")
+    settings_path.write_text(json.dumps(settings, indent=1))
+    unknown = set(cfg.methods) - set(METHODS)
+    if unknown:
+        raise ValueError(f"unknown methods {sorted(unknown)}; choose from {METHODS}")
+
+    entries = {e.name: e for e in load_map(map_root)}
+    queries = {q.name: q for q in load_queries(map_root, queries_file, list(entries.values()))}
+    ret = json.loads(Path(retrieval).read_text())
+    by_query = {r["query"]: r for r in ret["queries"]}
+    missing = sorted(set(queries) - set(by_query))
+    if missing:
+        raise ValueError(f"{retrieval}: has no candidates for queries {missing[:5]}; rerun reloc-retrieve on them")
+    runs = find_runs(run_folders)
+    all_variants = sorted({v for _, v in runs})
+    variants = variants or all_variants
+    results_path = out / "results.jsonl"
+    done = {(r["variant"], r["method"], r["query"]) for r in _records(results_path)}
+    loaded: dict[tuple[str, str], _Submap] = {}
+
+    def submap(name: str, variant: str) -> Optional[_Submap]:
+        if (name, variant) not in runs:
+            return None
+        if (name, variant) not in loaded:
+            loaded[(name, variant)] = _Submap(runs[(name, variant)], entries[name], cfg)
+        return loaded[(name, variant)]
+
+    todo = [(v, m, q) for v in variants for m in cfg.methods for q in queries if (v, m, q) not in done]
+    with open(results_path, "a") as sink, Progress() as bar:
+        task = bar.add_task("relocalizing", total=len(todo))
+        for variant, method, qname in todo:
+            q = queries[qname]
+            record = {"variant": variant, "method": method, "query": qname, "revisit": q.revisit,
+                      "relevant_submaps": list(q.relevant_submaps),
+                      "candidates": _localize(q, by_query[qname], variant, method, submap, cfg)}  # fmt: skip
+            sink.write(json.dumps(record) + "\n")
+            sink.flush()
+            bar.advance(task)
+    return list(_records(results_path))
+
+
+def _localize(q: Query, retrieved: dict, variant: str, method: str, submap, cfg: EvalConfig) -> list[dict]:
+    image = np.asarray(Image.open(q.image_path).convert("RGB"))
+    K = q.intrinsics.K()
+    gt = c2w_cv_from_gl(q.c2w_gl_world)
+    rows = []
+    for cand in retrieved["candidates"][: cfg.top_k]:
+        row = {"rank": cand["rank"], "submap": cand["submap"], "relevant": cand["submap"] in q.relevant_submaps,
+               "ok": False, "t_err_m": None, "r_err_deg": None, "confidence": 0.0, "ms": None, "failure": ""}  # fmt: skip
+        sm = submap(cand["submap"], variant)
+        if sm is None:
+            row["failure"] = f"no {variant} run of {cand['submap']}"
+            rows.append(row)
+            continue
+        start = time.perf_counter()
+        if method.startswith("6dgs"):
+            model, backbone = sm.sixdgs()
+            est = estimate_pose(model, backbone(image[None]), torch.tensor(K, device=cfg.device), method.split("-")[1])
+            ok, c2w, conf, failure = est.ok, est.c2w_cv, est.confidence, est.failure
+        else:
+            frames = [f["frame"] for f in retrieved["top_frames"] if f["submap"] == cand["submap"]][: cfg.pnp_references]
+            frames = frames or [cand["best_frame"]]
+            res = estimate_pose_pnp(image, K, [sm.reference(f) for f in frames], cfg.pnp)
+            ok, c2w, failure = res.ok, res.c2w_cv, res.failure or ""
+            conf = res.num_inliers / max(1, res.num_correspondences) if ok else 0.0
+        row["ms"] = 1e3 * (time.perf_counter() - start)
+        if ok:
+            t, r = pose_errors(c2w, sm.entry.T_world_submap, gt)
+            row.update(ok=True, t_err_m=t, r_err_deg=r, confidence=float(conf))
+        else:
+            row["failure"] = failure
+        rows.append(row)
+    return rows

@@ -1,0 +1,127 @@
+"""`reloc-eval`'s outputs from its records: `summary.json`, `per_query.csv`, `report.md` and the
+per-rank pose-error plot.
+
+summary.json:
+    {"queries": N (with a relevant submap), "hard_negatives": queries with none (not in recall),
+     "thresholds": {"10m_15deg": [10, 15], ...}, "top_k": K,
+     "recall": {VARIANT: {METHOD: {"10m_15deg": r, ...}}},          the method's own pick by confidence
+     "recall_best_of_top_k": {VARIANT: {METHOD: {...}}},            any of the top-K candidates
+     "per_rank": {VARIANT: {METHOD: {"1": {...}, "2": ...}}},       the candidate of that rank alone
+     "failures": {VARIANT: {METHOD: fraction of query-candidates without an estimate}},
+     "median_errors": {VARIANT: {METHOD: {"t_m": ..., "r_deg": ...}}},  of the confidence pick (recalled or not)
+     "ms_per_candidate": {VARIANT: {METHOD: median}}}
+Recall is a fraction in [0, 1].
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import statistics
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from reloc.eval.pose_recall import DEFAULT_THRESHOLDS, recall, recall_best_of, select, threshold_key
+
+
+def summarise(records: list[dict], top_k: int, thresholds=DEFAULT_THRESHOLDS) -> dict:
+    groups: dict[tuple[str, str], list[dict]] = defaultdict(list)
+    for r in records:
+        groups[(r["variant"], r["method"])].append(r)
+    keys = {threshold_key(t, a): [t, a] for t, a in thresholds}
+    out = {"queries": 0, "hard_negatives": 0, "thresholds": keys, "top_k": top_k, "recall": {},
+           "recall_best_of_top_k": {}, "per_rank": {}, "failures": {}, "median_errors": {}, "ms_per_candidate": {}}  # fmt: skip
+    for (variant, method), recs in sorted(groups.items()):
+        pos = [r for r in recs if r["relevant_submaps"]]
+        out["queries"] = max(out["queries"], len(pos))
+        out["hard_negatives"] = max(out["hard_negatives"], len(recs) - len(pos))
+        cands = [r["candidates"] for r in pos]
+        picks = [select(c, "confidence") for c in cands]
+        put = lambda name, value: out[name].setdefault(variant, {}).__setitem__(method, value)  # noqa: E731
+        put("recall", {k: recall(picks, t, a) for k, (t, a) in keys.items()})
+        put("recall_best_of_top_k", {k: recall_best_of(cands, top_k, t, a) for k, (t, a) in keys.items()})
+        put("per_rank", {str(k): {name: recall([select(c, "rank", k) for c in cands], t, a)
+                                  for name, (t, a) in keys.items()} for k in range(1, top_k + 1)})  # fmt: skip
+        flat = [c for cs in cands for c in cs]
+        put("failures", sum(not c["ok"] for c in flat) / max(1, len(flat)))
+        errs = [(t, a) for t, a in picks if t is not None]
+        put("median_errors", {"t_m": statistics.median(e[0] for e in errs) if errs else None,
+                              "r_deg": statistics.median(e[1] for e in errs) if errs else None})  # fmt: skip
+        ms = [c["ms"] for c in flat if c["ms"] is not None]
+        put("ms_per_candidate", statistics.median(ms) if ms else None)
+    return out
+
+
+def write_csv(records: list[dict], path: Path) -> None:
+    """One row per (variant, method, query, candidate)."""
+    cols = ["variant", "method", "query", "revisit", "rank", "submap", "relevant", "ok", "t_err_m", "r_err_deg",
+            "confidence", "ms", "failure"]  # fmt: skip
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=cols)
+        w.writeheader()
+        for r in records:
+            for c in r["candidates"]:
+                w.writerow({**{k: r[k] for k in ("variant", "method", "query", "revisit")}, **{k: c[k] for k in cols[4:]}})
+
+
+def plot_per_rank(records: list[dict], top_k: int, path: Path) -> None:
+    """Pose-error distributions per candidate rank (like the paper's pose-error figure): one row
+    per variant, translation and rotation error per method and rank, log scale."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    variants = sorted({r["variant"] for r in records})
+    methods = sorted({r["method"] for r in records})
+    fig, axes = plt.subplots(len(variants), 2, figsize=(11, 3.2 * len(variants)), squeeze=False)
+    for row, variant in enumerate(variants):
+        for col, (key, label) in enumerate((("t_err_m", "translation error (m)"), ("r_err_deg", "rotation error (deg)"))):
+            ax = axes[row, col]
+            data, ticks = [], []
+            for m in methods:
+                for k in range(1, top_k + 1):
+                    vals = [c[key] for r in records if r["variant"] == variant and r["method"] == m and r["relevant_submaps"]
+                            for c in r["candidates"] if c["rank"] == k and c["ok"]]  # fmt: skip
+                    data.append(np.maximum(vals, 1e-3) if vals else [np.nan])
+                    ticks.append(f"{m}\nrank {k}")
+            ax.boxplot(data, showfliers=True)
+            ax.set_xticks(range(1, len(ticks) + 1), ticks, fontsize=7)
+            ax.set_yscale("log")
+            ax.set_ylabel(label)
+            ax.set_title(variant, fontsize=9)
+            for t, a in DEFAULT_THRESHOLDS:
+                ax.axhline(t if key == "t_err_m" else a, color="grey", lw=0.6, ls="--")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write_markdown(summary: dict, path: Path) -> None:
+    keys = list(summary["thresholds"])
+    lines = [f"# Relocalization: {summary['queries']} queries with a relevant submap "
+             f"({summary['hard_negatives']} without), top-{summary['top_k']} candidates", "",
+             "Recall of the candidate each method picks by its confidence (best of the top-K in brackets).", "",
+             "| variant | method | " + " | ".join(f"R@{k}" for k in keys) + " | median t (m) | median R (°) | failures | ms/candidate |",
+             "|---" * (6 + len(keys)) + "|"]  # fmt: skip
+    for variant, methods in summary["recall"].items():
+        for method, rec in methods.items():
+            best = summary["recall_best_of_top_k"][variant][method]
+            med = summary["median_errors"][variant][method]
+            fmt = lambda v, spec: "–" if v is None else format(v, spec)  # noqa: E731
+            lines.append(f"| {variant} | {method} | " + " | ".join(f"{rec[k]:.3f} ({best[k]:.3f})" for k in keys)
+                         + f" | {fmt(med['t_m'], '.2f')} | {fmt(med['r_deg'], '.1f')} | "
+                         f"{summary['failures'][variant][method]:.2f} | {fmt(summary['ms_per_candidate'][variant][method], '.1f')} |")  # fmt: skip
+    lines += ["", "![pose errors per rank](pose_errors_per_rank.png)", ""]
+    path.write_text("\n".join(lines))
+
+
+def write_outputs(records: list[dict], out: Path, top_k: int) -> dict:
+    summary = summarise(records, top_k)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    write_csv(records, out / "per_query.csv")
+    plot_per_rank(records, top_k, out / "pose_errors_per_rank.png")
+    write_markdown(summary, out / "report.md")
+    return summary

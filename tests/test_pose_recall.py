@@ -1,0 +1,65 @@
+"""reloc-eval's arithmetic (issue #8): errors in the world frame, recall with failures and
+errors exactly at the thresholds, candidate selection, and the summary layout."""
+
+import numpy as np
+import pytest
+
+from regsplatfacto.geometry import invert_rigid, rigid, yaw_pitch_roll_matrix
+from reloc.eval.pose_recall import pose_errors, recall, recall_best_of, select
+from reloc.eval.report import summarise
+
+
+def test_pose_errors_undo_the_submap_frame():
+    T_world_submap = rigid(yaw_pitch_roll_matrix(1.1, -0.2, 0.3), np.array([120.0, -40.0, 7.0]))
+    gt_world = rigid(yaw_pitch_roll_matrix(0.4, 0.1, -0.05), np.array([130.0, -35.0, 8.5]))
+    est_submap = invert_rigid(T_world_submap) @ gt_world  # the exact pose, expressed in the submap
+    t, r = pose_errors(est_submap, T_world_submap, gt_world)
+    assert t == pytest.approx(0.0, abs=1e-9) and r == pytest.approx(0.0, abs=1e-5)
+    # 1 m along the submap's own x axis and 5 deg about a camera axis.
+    off = est_submap.copy()
+    off[:3, 3] += [1.0, 0.0, 0.0]
+    off[:3, :3] = off[:3, :3] @ yaw_pitch_roll_matrix(0.0, 0.0, np.radians(5.0))
+    t, r = pose_errors(off, T_world_submap, gt_world)
+    assert t == pytest.approx(1.0, abs=1e-9) and r == pytest.approx(5.0, abs=1e-6)
+    # Ignoring the submap frame would be ~130 m off: the transform is really applied.
+    assert pose_errors(est_submap, np.eye(4), gt_world)[0] > 100
+
+
+def test_recall_counts_failures_and_is_inclusive_at_thresholds():
+    pairs = [(10.0, 15.0), (10.000001, 1.0), (1.0, 15.000001), (None, None), (float("inf"), 0.0), (0.5, 0.5)]
+    assert recall(pairs, 10.0, 15.0) == pytest.approx(2 / 6)
+    assert recall(pairs, 2.0, 10.0) == pytest.approx(1 / 6)
+    assert np.isnan(recall([], 10.0, 15.0))
+
+
+def _cand(rank, ok, t=None, r=None, conf=0.0):
+    return {"rank": rank, "ok": ok, "t_err_m": t, "r_err_deg": r, "confidence": conf}
+
+
+def test_selection_by_rank_confidence_and_best_of_k():
+    cands = [_cand(1, True, 30.0, 50.0, 0.2), _cand(2, False), _cand(3, True, 1.0, 2.0, 0.9)]
+    assert select(cands, "rank", 1) == (30.0, 50.0)
+    assert select(cands, "rank", 2) == (None, None)  # failed
+    assert select(cands, "confidence") == (1.0, 2.0)
+    assert select([_cand(1, False)], "confidence") == (None, None)
+    per_query = [cands, [_cand(1, True, 5.0, 5.0, 0.5)], [_cand(1, False)]]
+    assert recall_best_of(per_query, 1, 10, 15) == pytest.approx(1 / 3)
+    assert recall_best_of(per_query, 3, 10, 15) == pytest.approx(2 / 3)
+
+
+def test_summary_layout_and_values():
+    def rec(query, cands, relevant=("s1",)):
+        return {"variant": "regsplatfacto", "method": "pnp", "query": query, "relevant_submaps": list(relevant),
+                "candidates": [{**c, "ms": 3.0} for c in cands]}
+
+    records = [rec("a", [_cand(1, True, 1.0, 1.0, 0.9), _cand(2, True, 50.0, 90.0, 0.1)]),
+               rec("b", [_cand(1, True, 50.0, 90.0, 0.1), _cand(2, True, 5.0, 12.0, 0.8)]),
+               rec("c", [_cand(1, False), _cand(2, False)]),
+               rec("neg", [_cand(1, True, 1.0, 1.0, 0.9)], relevant=())]  # fmt: skip
+    s = summarise(records, top_k=2)
+    assert s["queries"] == 3 and s["hard_negatives"] == 1
+    assert s["recall"]["regsplatfacto"]["pnp"] == pytest.approx({"10m_15deg": 2 / 3, "2m_10deg": 1 / 3})
+    assert s["per_rank"]["regsplatfacto"]["pnp"]["1"] == pytest.approx({"10m_15deg": 1 / 3, "2m_10deg": 1 / 3})
+    assert s["per_rank"]["regsplatfacto"]["pnp"]["2"] == pytest.approx({"10m_15deg": 1 / 3, "2m_10deg": 0.0})
+    assert s["recall_best_of_top_k"]["regsplatfacto"]["pnp"]["10m_15deg"] == pytest.approx(2 / 3)
+    assert s["failures"]["regsplatfacto"]["pnp"] == pytest.approx(2 / 6)
