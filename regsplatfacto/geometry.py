@@ -94,13 +94,19 @@ def project_points(points: np.ndarray, c2w_cv: np.ndarray, K: np.ndarray, width:
 R_BODY_CAM_CV = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 
+def w2c_cv_from_c2w_cv(c2w_cv: torch.Tensor) -> torch.Tensor:
+    """`[..., 4, 4]` world-to-camera from camera-to-world `[..., 3, 4]` or `[..., 4, 4]`, both
+    OpenCV axes, inverted analytically (no `linalg.inv`, no host sync)."""
+    R, t = c2w_cv[..., :3, :3], c2w_cv[..., :3, 3:4]
+    out = torch.zeros(c2w_cv.shape[:-2] + (4, 4), device=c2w_cv.device, dtype=c2w_cv.dtype)
+    out[..., :3, :3] = R.transpose(-1, -2)
+    out[..., :3, 3:4] = -R.transpose(-1, -2) @ t
+    out[..., 3, 3] = 1.0
+    return out
+
+
 def w2c_cv_from_c2w_gl(c2w_gl: torch.Tensor) -> torch.Tensor:
     """`[C, 4, 4]` world-to-camera (OpenCV axes, gsplat's `viewmats`) from camera-to-world in OpenGL
     axes `[C, 3, 4]` or `[C, 4, 4]` (nerfstudio's cameras), inverted analytically."""
-    R = c2w_gl[:, :3, :3] * torch.tensor([1.0, -1.0, -1.0], device=c2w_gl.device, dtype=c2w_gl.dtype)
-    t = c2w_gl[:, :3, 3:4]
-    out = torch.zeros(c2w_gl.shape[0], 4, 4, device=c2w_gl.device, dtype=c2w_gl.dtype)
-    out[:, :3, :3] = R.transpose(1, 2)
-    out[:, :3, 3:4] = -R.transpose(1, 2) @ t
-    out[:, 3, 3] = 1.0
-    return out
+    flip = torch.tensor([1.0, -1.0, -1.0, 1.0], device=c2w_gl.device, dtype=c2w_gl.dtype)
+    return w2c_cv_from_c2w_cv(c2w_gl[:, :3, :4] * flip)

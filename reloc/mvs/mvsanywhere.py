@@ -73,6 +73,7 @@ import torch
 import torch.nn.functional as F
 import torch.utils.model_zoo
 
+from regsplatfacto.geometry import invert_rigid
 from reloc.mvs.backend import DepthPrediction, SceneBounds, View, scale_intrinsics
 
 ENV_CHECKPOINT = "RELOC_MVSA_CHECKPOINT"
@@ -147,11 +148,7 @@ def mvsa_extrinsics(c2w_cv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     has z > 0 in `cam_T_world @ X_world`.
     """
     world_T_cam = np.asarray(c2w_cv, dtype=np.float64)
-    R, t = world_T_cam[:3, :3], world_T_cam[:3, 3]
-    cam_T_world = np.eye(4)
-    cam_T_world[:3, :3] = R.T
-    cam_T_world[:3, 3] = -R.T @ t
-    return cam_T_world, world_T_cam.copy()
+    return invert_rigid(world_T_cam), world_T_cam.copy()
 
 
 def imagenet_normalize(image_b3hw: torch.Tensor) -> torch.Tensor:

@@ -39,6 +39,7 @@ from typing import Literal, NamedTuple, Optional, Union
 import torch
 from torch import Tensor
 
+from regsplatfacto.geometry import w2c_cv_from_c2w_cv
 from regsplatfacto.losses import project
 from regsplatfacto.raster.projection import quat_to_rotmat
 
@@ -295,10 +296,7 @@ def frustum_view_counts(
     Ks = Ks.expand(C, 3, 3) if Ks.ndim == 2 else Ks
     counts = torch.zeros(means.shape[0], dtype=torch.long, device=means.device)
     for c2w, K in zip(c2w_cv.to(means.dtype), Ks.to(means.dtype)):
-        R, t = c2w[:3, :3], c2w[:3, 3]
-        w2c = torch.eye(4, dtype=means.dtype, device=means.device)
-        w2c[:3, :3], w2c[:3, 3] = R.T, -R.T @ t
-        inside, _, _, z = project(means, w2c, K, width, height, near)
+        inside, _, _, z = project(means, w2c_cv_from_c2w_cv(c2w), K, width, height, near)
         counts += inside & (z < far)
     return counts
 

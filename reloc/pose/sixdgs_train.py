@@ -30,7 +30,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 from torch import Tensor
 
 from regsplatfacto.data.submap import load_submap
-from regsplatfacto.geometry import c2w_cv_from_gl
+from regsplatfacto.geometry import c2w_cv_from_gl, w2c_cv_from_c2w_cv
 from regsplatfacto.losses import project
 from reloc.pose.backbone import Backbone, PatchFeatures
 from reloc.pose.rays import RayConfig, RaySet, cast_rays
@@ -108,10 +108,7 @@ def ray_targets(rays: RaySet, views: TrainingViews, grid: tuple[int, int], width
         C = c2w[:3, 3]
         along = ((C - rays.origins) * rays.directions).sum(-1).clamp_min(0.0)
         dist = (rays.origins + along[:, None] * rays.directions - C).norm(dim=-1)
-        R, t = c2w[:3, :3], c2w[:3, 3]
-        w2c = torch.eye(4)
-        w2c[:3, :3], w2c[:3, 3] = R.T, -R.T @ t
-        inside, u, v, _ = project(rays.means, w2c, views.K, W, H)
+        inside, u, v, _ = project(rays.means, w2c_cv_from_c2w_cv(c2w), views.K, W, H)
         delta = (1.0 - torch.tanh(dist / width_m)) * inside
         total = delta.sum()
         s_all.append(delta * (M / total) if total > 0 else torch.zeros_like(delta))
