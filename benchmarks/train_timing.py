@@ -108,6 +108,25 @@ def _profile(step: int, fn):
     return result
 
 
+BLOCK = 100  # steps per timed block
+
+
+def _summary(block_ms: list[float]) -> dict:
+    """ms/iter from the per-block means: median after the first 10 % of the run, and per 500 steps
+    (the cost changes with the schedule: resolution, Chamfer ramp, densification); the total time
+    of the timed iterations (profiled blocks excluded)."""
+    clean = [b for b in block_ms if b == b]
+    steady = [b for b in block_ms[len(block_ms) // 10 :] if b == b]
+    per = 500 // BLOCK
+    windows = [[b for b in block_ms[i : i + per] if b == b] for i in range(0, len(block_ms), per)]
+    return {
+        "ms_per_iter_median": statistics.median(steady) if steady else None,
+        "ms_per_iter_per_500": [statistics.mean(w) if w else None for w in windows],
+        "time_in_iterations_s": sum(clean) * BLOCK / 1e3,
+        "timing": f"{BLOCK}-step blocks, one CUDA sync per block",
+    }
+
+
 def run(method: str, data: Path, steps: int, out: Path, overrides: list[str], profile_steps: set[int],
         partial: Path | None = None, cprofile: Path | None = None) -> dict:
     from nerfstudio.engine.trainer import Trainer
@@ -122,21 +141,36 @@ def run(method: str, data: Path, steps: int, out: Path, overrides: list[str], pr
     trainer: Trainer = config.setup(local_rank=0, world_size=1)
     trainer.setup()
     cuda = torch.cuda.is_available()
-    times: list[float] = []
+    # Timed in blocks of BLOCK steps with one sync at each block's end, as ns-train runs (a sync
+    # per step would stop the host from queueing ahead). A block spans everything between two
+    # iterations, the trainer's callbacks (densification) and logging included. Blocks holding a
+    # profiled step are left out of the medians.
+    block_ms: list[float] = []
+    mark = {"t": None, "n": 0, "profiled": False}
     iteration = trainer.train_iteration
 
+    def _sync():
+        if cuda:
+            torch.cuda.synchronize()
+
     def timed(step):
-        if cuda:
-            torch.cuda.synchronize()
-        t0 = time.perf_counter()
-        result = _profile(step, lambda: iteration(step)) if step in profile_steps else iteration(step)
-        if cuda:
-            torch.cuda.synchronize()
-        times.append(time.perf_counter() - t0)
-        if partial is not None and len(times) % 1000 == 0:  # survives a run cut short by a time limit
-            per_500 = [1e3 * statistics.median(times[b : b + 500]) for b in range(0, len(times), 500)]
-            partial.write_text(json.dumps({"method": method, "steps_done": len(times), "ms_per_iter_median_per_500": per_500,
-                                           "gaussians": int(trainer.pipeline.model.means.shape[0])}))  # fmt: skip
+        if mark["t"] is None:
+            _sync()
+            mark["t"] = time.perf_counter()
+        if step in profile_steps:
+            mark["profiled"] = True
+            result = _profile(step, lambda: iteration(step))
+        else:
+            result = iteration(step)
+        mark["n"] += 1
+        if mark["n"] % BLOCK == 0:
+            _sync()
+            now = time.perf_counter()
+            block_ms.append(float("nan") if mark["profiled"] else 1e3 * (now - mark["t"]) / BLOCK)
+            mark["t"], mark["profiled"] = now, False
+            if partial is not None and mark["n"] % 1000 == 0:  # survives a run cut short by a time limit
+                partial.write_text(json.dumps({"method": method, "steps_done": mark["n"], **_summary(block_ms),
+                                               "gaussians": int(trainer.pipeline.model.means.shape[0])}))  # fmt: skip
         return result
 
     trainer.train_iteration = timed
@@ -156,12 +190,8 @@ def run(method: str, data: Path, steps: int, out: Path, overrides: list[str], pr
         pstats.Stats(prof).sort_stats("cumulative").print_stats(40)
         pstats.Stats(prof).sort_stats("tottime").print_stats(25)
     wall = time.perf_counter() - t0
-    steady = times[len(times) // 10 :]
-    bins = range(0, len(times), 500)  # the cost changes with the schedule (resolution, Chamfer, densification)
     result = {
-        "method": method, "steps": steps, "wall_s": wall,
-        "ms_per_iter_median": 1e3 * statistics.median(steady), "ms_per_iter_mean": 1e3 * statistics.mean(times),
-        "ms_per_iter_median_per_500": [1e3 * statistics.median(times[b : b + 500]) for b in bins],
+        "method": method, "steps": steps, "wall_s": wall, **_summary(block_ms),
         "peak_gpu_mem_gib": torch.cuda.max_memory_allocated() / 2**30 if cuda else None,
         "config": str(config.get_base_dir() / "config.yml"),
     }  # fmt: skip

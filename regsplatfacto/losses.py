@@ -58,16 +58,19 @@ def normal_cosine(normals: Tensor, prior: Tensor, valid: Tensor) -> Tensor:
 class LidarCloud:
     """A fixed LiDAR cloud `[N, 3]` (submap frame) for nearest-neighbour matching.
 
-    On a CPU, matches come from a KD-tree. On CUDA, without waiting for the host: queries near
-    the cloud (in a band of cells twice the point spacing around it) take the nearest of the `k`
-    cloud points nearest to their cell's centre, looked up in a table built once (exact for >99 %
-    of such queries); the others (floaters) are matched by brute force against the whole cloud,
-    in chunks.
+    On a CPU, matches come from a KD-tree. On CUDA, with no host sync and no data-dependent shapes:
+    queries near the cloud (in a band of cells twice the point spacing around it) take the nearest
+    of the `k` cloud points nearest to their cell's centre, looked up in a table built once (exact
+    for >99 % of such queries). The others (floaters) take the nearest point of a voxel subsample
+    of the cloud (at most `coarse_points`, by brute force), refined among the `k` candidates of that
+    point's cell: never farther than the exact neighbour plus the subsample's voxel diagonal
+    (`coarse_bound`), and most often exact.
     """
 
-    def __init__(self, xyz: Tensor, k: int = 8):
+    def __init__(self, xyz: Tensor, k: int = 8, coarse_points: int = 8192):
         self.xyz = xyz
         self.k = k
+        self.coarse_points = coarse_points
         self.tree = cKDTree(xyz.detach().cpu().numpy())
         self._tables = None
 
@@ -99,31 +102,45 @@ class LidarCloud:
         band_ijk = np.unique((occupied[:, None] + offsets[None]).reshape(-1, 3), axis=0)
         band = (band_ijk * [dims[1] * dims[2], dims[2], 1]).sum(-1)  # sorted, as band_ijk is
         cand = self.tree.query(lo + (band_ijk + 0.5) * fine, k=k)[1].reshape(len(band), -1)
+        # The floaters' subsample: one point per voxel, the voxel doubled until few enough remain.
+        size = fine
+        while True:
+            _, first = np.unique(np.floor((pts - lo) / size).astype(np.int64), axis=0, return_index=True)
+            if len(first) <= self.coarse_points:
+                break
+            size *= 2.0
+        self.coarse_bound = float(np.sqrt(3.0) * size)
         return {"lo": torch.as_tensor(lo, dtype=dtype, device=device), "fine": fine,
                 "dims": torch.as_tensor(dims, device=device), "band": torch.as_tensor(band, device=device),
-                "cand": torch.as_tensor(cand, dtype=torch.int32, device=device)}  # fmt: skip
+                "cand": torch.as_tensor(cand, dtype=torch.int32, device=device),
+                "coarse": torch.as_tensor(np.sort(first), device=device)}  # fmt: skip
 
-    def _grid_nearest(self, q: Tensor, chunk: int = 32768) -> Tensor:
+    def _grid_nearest(self, q: Tensor, chunk: int = 16384, seeds: int = 4) -> Tensor:
+        """Indices `[M]` into the cloud of the matches of `q [M, 3]` (see the class docstring)."""
         if self._tables is None or self._tables["band"].device != q.device:
             self._tables = self._build_tables(q.device, q.dtype)
+        coarse = self.xyz[self._tables["coarse"]]
+        seeds = min(seeds, len(coarse))
+        out = []
+        for s in range(0, len(q), chunk):  # bounds the [chunk, coarse_points] distance matrix
+            part = q[s : s + chunk]
+            pos, in_band = self._cell(part)
+            # Floaters: the cells of the `seeds` nearest subsample points (always in the band), and those points.
+            seed = self._tables["coarse"][torch.cdist(part, coarse).topk(seeds, dim=1, largest=False).indices]
+            seed_pos, _ = self._cell(self.xyz[seed.reshape(-1)])
+            pos = torch.where(in_band[:, None], pos[:, None], seed_pos.reshape(seed.shape))  # [m, seeds]
+            options = torch.cat([self._tables["cand"][pos].long().flatten(1), seed], dim=1)  # [m, seeds * (k + 1)]
+            d = (self.xyz[options] - part[:, None]).norm(dim=-1)
+            out.append(options.gather(1, d.argmin(dim=1, keepdim=True))[:, 0])
+        return torch.cat(out)
+
+    def _cell(self, p: Tensor) -> tuple[Tensor, Tensor]:
+        """Row of the band table `[M]` for the cells of `p [M, 3]`, and whether the cell is in the band."""
         t = self._tables
-        ijk = torch.minimum(((q - t["lo"]) / t["fine"]).floor().long().clamp_min(0), t["dims"] - 1)
+        ijk = torch.minimum(((p - t["lo"]) / t["fine"]).floor().long().clamp_min(0), t["dims"] - 1)
         key = (ijk[:, 0] * t["dims"][1] + ijk[:, 1]) * t["dims"][2] + ijk[:, 2]
         pos = torch.searchsorted(t["band"], key).clamp_max(len(t["band"]) - 1)
-        in_band = t["band"][pos] == key
-        options = t["cand"][pos].long()  # [M, k]
-        d = (self.xyz[options] - q[:, None]).norm(dim=-1)
-        idx = options.gather(1, d.argmin(dim=1, keepdim=True))[:, 0]
-        far = (~in_band).nonzero().squeeze(1)
-        if len(far):
-            best_d = torch.full((len(far),), float("inf"), device=q.device, dtype=q.dtype)
-            best_i = torch.zeros(len(far), dtype=torch.long, device=q.device)
-            for s in range(0, len(self.xyz), chunk):
-                m, i = torch.cdist(q[far], self.xyz[s : s + chunk]).min(dim=1)
-                better = m < best_d
-                best_d, best_i = torch.where(better, m, best_d), torch.where(better, i + s, best_i)
-            idx[far] = best_i
-        return idx
+        return pos, t["band"][pos] == key
 
 
 def _reduce(d: Tensor, reduction: str, weights: Tensor | None = None) -> Tensor:

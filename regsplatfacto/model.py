@@ -23,6 +23,7 @@ from regsplatfacto import losses
 from regsplatfacto.geometry import w2c_cv_from_c2w_gl
 from regsplatfacto.lpips import OfflineLPIPS
 from regsplatfacto.raster import rasterization
+from regsplatfacto.sync_free import PSNR, SyncFreeDefaultStrategy
 
 
 @dataclass
@@ -113,11 +114,13 @@ class RegSplatfactoModel(SplatfactoModel):
             self.gauss_params["features_dc"].data.copy_(dc)
 
         self.lidar = losses.LidarCloud(meta["lidar_xyz"]) if "lidar_xyz" in meta else None
+        # The same densification and metrics, without making every training step wait for the GPU.
+        self.strategy, self.psnr = SyncFreeDefaultStrategy.from_strategy(self.strategy), PSNR()
         self.scene_scale = 1.0
         if cfg.metric_scale and meta.get("camera_centres") is not None:
             c = meta["camera_centres"]
             self.scene_scale = max(1.0, 1.1 * float((c - c.mean(0)).norm(dim=-1).max()))
-            self.strategy_state = self.strategy.initialize_state(scene_scale=self.scene_scale)
+        self.strategy_state = self.strategy.initialize_state(scene_scale=self.scene_scale)
         self._view = None
 
     def k_nearest_sklearn(self, x: torch.Tensor, k: int):
@@ -165,7 +168,11 @@ class RegSplatfactoModel(SplatfactoModel):
         camera.rescale_output_resolution(1 / scale)
         viewmat = w2c_cv_from_c2w_gl(c2w_gl)
         K = camera.get_intrinsics_matrices().to(self.device)
-        W, H = int(camera.width.item()), int(camera.height.item())
+        size_hw = (camera.metadata or {}).get("image_size_hw")  # host ints from the datamanager: no sync
+        if size_hw is not None:  # as rescale_output_resolution rounds (down), for a power-of-two scale
+            H, W = size_hw[0] // scale, size_hw[1] // scale
+        else:
+            W, H = int(camera.width.item()), int(camera.height.item())
         self.last_size = (H, W)
         camera.rescale_output_resolution(scale)
         render_mode = "RGB+ED" if (self.config.output_depth_during_training or not self.training) else "RGB"

@@ -119,16 +119,19 @@ def test_project():
 
 def test_grid_nearest_agrees_with_kdtree():
     """The CUDA matching (run here on the CPU) finds the exact neighbour for >99 % of the queries
-    near the surface (the rest stay close) and for every floater."""
+    near the surface (the rest stay close); floaters get a neighbour within the documented bound of
+    the exact one, and within a few per cent of its distance."""
     g = torch.Generator().manual_seed(0)
     u, v = torch.rand(40000, generator=g) * 20, torch.rand(40000, generator=g) * 20
     cloud = torch.stack([u, v, 0.3 * torch.sin(u) + 0.01 * torch.randn(40000, generator=g)], -1)
     lidar = losses.LidarCloud(cloud, k=8)
     near = cloud[:3000] + 0.05 * torch.randn(3000, 3, generator=g)
     far = torch.rand(3000, 3, generator=g) * torch.tensor([20.0, 20.0, 6.0]) + torch.tensor([0.0, 0.0, 1.0])
-    for q, exact_share, max_rel in ((near, 0.99, 5.0), (far, 1.0, 0.0)):
+    for q, exact_share, max_rel in ((near, 0.99, 5.0), (far, 0.4, 0.1)):
         exact = (q - lidar.nearest(q, "kdtree")).norm(dim=-1)
         grid = (q - lidar.nearest(q, "grid")).norm(dim=-1)
         assert (grid >= exact - 1e-6).all()
+        assert (grid - exact <= lidar.coarse_bound).all()
         assert (grid - exact < 1e-6).float().mean() >= exact_share
         assert ((grid - exact) / exact).max() <= max_rel + 1e-6
+

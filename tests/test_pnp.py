@@ -79,12 +79,13 @@ def _reference(kf) -> Reference:
 
 
 @pytest.mark.parametrize("submap", ["submap_002", "submap_003"])
-def test_pnp_recovers_keyframe_pose_from_neighbours(small_world, submap):
+# Upscaling 2x gives SIFT enough octaves on 160x120 renders.
+@pytest.mark.parametrize("matcher, kwargs", [("sift", {"upscale": 2.0}), ("aliked-lightglue", {})])
+def test_pnp_recovers_keyframe_pose_from_neighbours(small_world, submap, matcher, kwargs):
     kfs = load_submap(small_world / submap).keyframes
     m = len(kfs) // 2
     query = _reference(kfs[m])
-    # Upscaling 2x gives SIFT enough octaves on 160x120 renders.
-    config = PnPConfig(matcher_kwargs={"upscale": 2.0})
+    config = PnPConfig(matcher=matcher, matcher_kwargs=kwargs)
     res = estimate_pose_pnp(query.image, query.K, [_reference(kfs[m - 1]), _reference(kfs[m + 1])], config)
     assert res.ok, res.failure
     assert len(res.matches_per_reference) == 2 and min(res.correspondences_per_reference) > 0
@@ -104,5 +105,5 @@ def test_too_few_matches_is_a_failure_result_not_an_error():
 
 
 def test_unknown_matcher_name_is_a_clear_error():
-    with pytest.raises(ValueError, match="unknown matcher 'superglue'.*available: \\['sift'\\]"):
+    with pytest.raises(ValueError, match="unknown matcher 'superglue'.*available: \\['aliked-lightglue', 'disk-lightglue', 'sift'\\]"):
         make_matcher("superglue")

@@ -58,6 +58,15 @@ class RegDatamanager(FullImageDatamanager[RegDataset]):
                         d[key] = d[key].to(self.device)
         return data
 
+    def next_train(self, step: int):
+        """nerfstudio's next training view, with its image size as host ints in the camera's
+        metadata (`image_size_hw`), so the model need not read it back from the GPU."""
+        camera, data = super().next_train(step)
+        cpu = self.train_dataset.cameras
+        i = camera.metadata["cam_idx"]
+        camera.metadata["image_size_hw"] = (int(cpu.height[i, 0]), int(cpu.width[i, 0]))
+        return camera, data
+
 
 @dataclass
 class RegDatamanagerConfig(FullImageDatamanagerConfig):

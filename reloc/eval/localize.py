@@ -10,6 +10,7 @@ timestamp of each (submap, variant) is used.
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 from dataclasses import asdict, dataclass, field
@@ -25,6 +26,7 @@ from regsplatfacto.geometry import c2w_cv_from_gl
 from reloc.eval.pose_recall import pose_errors
 from reloc.mapdata import Query, SubmapEntry, load_map, load_queries
 from reloc.pose.backbone import make_backbone
+from reloc.pose.features import make_matcher
 from reloc.pose.pnp import PnPConfig, Reference, estimate_pose_pnp
 from reloc.pose.scene import GaussianScene
 from reloc.pose.sixdgs import SixDGSConfig, estimate_pose
@@ -156,20 +158,21 @@ def evaluate(map_root: Path, retrieval: Path, run_folders: list[Path], out: Path
         return loaded[(name, variant)]
 
     todo = [(v, m, q) for v in variants for m in cfg.methods for q in queries if (v, m, q) not in done]
+    matcher = functools.cache(lambda: make_matcher(cfg.pnp.matcher, **cfg.pnp.matcher_kwargs))  # built once, if used
     with open(results_path, "a") as sink, Progress() as bar:
         task = bar.add_task("relocalizing", total=len(todo))
         for variant, method, qname in todo:
             q = queries[qname]
             record = {"variant": variant, "method": method, "query": qname, "revisit": q.revisit,
                       "relevant_submaps": list(q.relevant_submaps),
-                      "candidates": _localize(q, by_query[qname], variant, method, submap, cfg)}  # fmt: skip
+                      "candidates": _localize(q, by_query[qname], variant, method, submap, matcher, cfg)}  # fmt: skip
             sink.write(json.dumps(record) + "\n")
             sink.flush()
             bar.advance(task)
     return list(_records(results_path))
 
 
-def _localize(q: Query, retrieved: dict, variant: str, method: str, submap, cfg: EvalConfig) -> list[dict]:
+def _localize(q: Query, retrieved: dict, variant: str, method: str, submap, matcher, cfg: EvalConfig) -> list[dict]:
     image = np.asarray(Image.open(q.image_path).convert("RGB"))
     K = q.intrinsics.K()
     gt = c2w_cv_from_gl(q.c2w_gl_world)
@@ -190,7 +193,7 @@ def _localize(q: Query, retrieved: dict, variant: str, method: str, submap, cfg:
         else:
             frames = [f["frame"] for f in retrieved["top_frames"] if f["submap"] == cand["submap"]][: cfg.pnp_references]
             frames = frames or [cand["best_frame"]]
-            res = estimate_pose_pnp(image, K, [sm.reference(f) for f in frames], cfg.pnp)
+            res = estimate_pose_pnp(image, K, [sm.reference(f) for f in frames], cfg.pnp, matcher())
             ok, c2w, failure = res.ok, res.c2w_cv, res.failure or ""
             conf = res.num_inliers / max(1, res.num_correspondences) if ok else 0.0
         row["ms"] = 1e3 * (time.perf_counter() - start)

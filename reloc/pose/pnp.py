@@ -35,7 +35,7 @@ class Reference(NamedTuple):
 class PnPConfig:
     """Matcher choice and RANSAC PnP settings."""
 
-    matcher: str = "sift"
+    matcher: str = "aliked-lightglue"
     matcher_kwargs: dict = field(default_factory=dict)
     reprojection_px: float = 3.0  # RANSAC inlier threshold, pixels
     iterations: int = 2000

@@ -172,21 +172,27 @@ class SixDGS(nn.Module):
         self._keys = None
         return super().load_state_dict(*args, **kwargs)
 
-    def _tokens(self, patches: PatchFeatures) -> Tensor:
+    def tokens(self, patches: PatchFeatures) -> Tensor:
+        """`[B, M, C + grid]` the patches' features, normalised, with their grid position encoding."""
         h, w = patches.grid
         grid = grid_encoding(h, w, self.cfg.grid_freqs, patches.features.device)
         return torch.cat([self.image_norm(patches.features), grid.expand(patches.features.shape[0], -1, -1)], -1)
 
-    def logits(self, patches: PatchFeatures, rays: Optional[Tensor] = None) -> tuple[Tensor, Tensor]:
-        """`(scores, matches)`, each `[B, M, N]`: scaled dot products of the images' patch queries
-        with the ray keys, for the ray scores (softmax over rays) and for the ray-to-patch
-        correspondences (softmax over patches); `rays` restricts the matches to those rays."""
-        tokens = self._tokens(patches)
-        keys, match_keys = self.ray_keys()
-        if rays is not None:
-            match_keys = match_keys[rays]
-        scale = self.cfg.dim**-0.5
-        return self.query(tokens) @ keys.T * scale, self.match_query(tokens) @ match_keys.T * scale
+    def score_logits(self, tokens: Tensor) -> Tensor:
+        """`[B, M, N]` scaled dot products of the patch queries with all ray keys (the ray scores'
+        softmax runs over rays)."""
+        return self.query(tokens) @ self.ray_keys()[0].T * self.cfg.dim**-0.5
+
+    def match_logits(self, tokens: Tensor, rays: Optional[Tensor] = None) -> Tensor:
+        """`[B, M, K]` the same for the ray-to-patch correspondences (softmax over patches), for the
+        rays `rays [K]` (all when None)."""
+        keys = self.ray_keys()[1]
+        return self.match_query(tokens) @ (keys if rays is None else keys[rays]).T * self.cfg.dim**-0.5
+
+    def logits(self, patches: PatchFeatures) -> tuple[Tensor, Tensor]:
+        """`(scores, matches)`, each `[B, M, N]`: `score_logits` and `match_logits` of all rays."""
+        tokens = self.tokens(patches)
+        return self.score_logits(tokens), self.match_logits(tokens)
 
 
 def ray_scores(logits: Tensor) -> Tensor:
@@ -252,11 +258,17 @@ def estimate_pose(model: SixDGS, patches: PatchFeatures, K: Tensor, mode: Mode =
     if patches.features.shape[0] != 1:
         raise ValueError(f"estimate_pose takes one image, got {patches.features.shape[0]}")
     model.eval()
-    logits = model.logits(patches, rays=torch.zeros(0, dtype=torch.long))[0][0]  # [M, N]
+    cfg = model.cfg
+    tokens = model.tokens(patches)
+    logits = model.score_logits(tokens)[0]  # [M, N]
     scores = ray_scores(logits)
     rays = model.rays
-    top = top_rays_one_per_gaussian(scores, rays.gaussian, model.cfg.top_k)
-    o, d, w = rays.origins[top].double(), rays.directions[top].double(), scores[top].double()
+    K = torch.as_tensor(K, device=rays.origins.device)
+    # One ranking serves both: the top_k solve rays are the head of the (sorted) PnP rays.
+    ranked = top_rays_one_per_gaussian(scores, rays.gaussian, max(cfg.top_k, cfg.pnp_top_k if mode == "improved" else 0))
+    top = ranked[: cfg.top_k]
+    # The solvers work on a few hundred rays: many small steps, faster on the host than as GPU launches.
+    o, d, w = rays.origins[top].double().cpu(), rays.directions[top].double().cpu(), scores[top].double().cpu()
     M = logits.shape[0]
     details = {"top_score_share": float(w.sum() / M), "rays": int(len(scores)), "top_k": int(len(top))}
     try:
@@ -267,41 +279,40 @@ def estimate_pose(model: SixDGS, patches: PatchFeatures, K: Tensor, mode: Mode =
             if float(wf.sum()) <= 0:
                 return _failure(mode, "no top ray points towards the centre found")
             z = -torch.nn.functional.normalize((wf[:, None] * d).sum(0), dim=0)
-            x = torch.linalg.cross(model.up_cv.double(), z)
+            x = torch.linalg.cross(model.up_cv.double().cpu(), z)
             if float(x.norm()) < 1e-6:
                 return _failure(mode, "optical axis parallel to the up reference")
             x = x / x.norm()
             R = torch.stack([x, torch.linalg.cross(z, x), z], dim=1)  # columns: camera axes in the submap frame
             confidence = details["top_score_share"]
         else:
-            rc = robust_centre_from_lines(o, d, w, threshold=model.cfg.centre_threshold * float(model.scale),
+            rc = robust_centre_from_lines(o, d, w, threshold=cfg.centre_threshold * float(model.scale),
                                           generator=generator)  # fmt: skip
             centre = rc.centre
-            pix = soft_argmax_pixels(model.logits(patches, rays=top)[1][0], patches).double()
+            details.update(centre_inlier_fraction=rc.inlier_fraction, centre_residual_m=rc.residual)
+            pix = soft_argmax_pixels(model.match_logits(tokens, ranked)[0], patches).double().cpu()  # [len(ranked), 2]
+            means = rays.means[ranked].double().cpu()
             patch_px = float((patches.pixels[1] - patches.pixels[0]).abs().max()) if M > 1 else 1.0
-            fx = float(K[0, 0])
-            thr = float(np.degrees(np.arctan(model.cfg.rotation_threshold_patches * patch_px / fx)))
-            rot = rotation_from_correspondences(centre, rays.means[top].double(), pix, K.double(), w,
+            Kh = K.double().cpu()
+            # PnP on the correspondences, accepted when it agrees with the line centre; tried first
+            # because when it is accepted the lines' rotation is not needed.
+            pnp = solve_pnp(means[: cfg.pnp_top_k].numpy(), pix[: cfg.pnp_top_k].numpy(), Kh.numpy(),
+                            PnPConfig(reprojection_px=cfg.pnp_threshold_patches * patch_px,
+                                      min_inliers=cfg.pnp_min_inliers))  # fmt: skip
+            frac = pnp.num_inliers / max(1, pnp.num_correspondences)
+            shift = float(np.linalg.norm(pnp.c2w_cv[:3, 3] - centre.numpy())) if pnp.ok else float("inf")
+            details.update(pnp_inliers=pnp.num_inliers, pnp_correspondences=pnp.num_correspondences, pnp_shift_m=shift)
+            if pnp.ok and frac >= cfg.pnp_min_inlier_fraction and shift <= cfg.pnp_max_shift * float(model.scale):
+                details["solver"] = "pnp"
+                return PoseEstimate(True, pnp.c2w_cv.astype(np.float64), frac, mode, details=details)
+            details["pnp_failure"] = pnp.failure or "inlier fraction or shift from the line centre out of bounds"
+            thr = float(np.degrees(np.arctan(cfg.rotation_threshold_patches * patch_px / float(Kh[0, 0]))))
+            rot = rotation_from_correspondences(centre, means[: len(top)], pix[: len(top)], Kh, w,
                                                 threshold_deg=thr, generator=generator)  # fmt: skip
             R = rot.rotation
             confidence = rc.inlier_fraction * rot.inlier_fraction
-            details.update(centre_inlier_fraction=rc.inlier_fraction, centre_residual_m=rc.residual,
-                           rotation_inlier_fraction=rot.inlier_fraction, rotation_residual_deg=rot.residual_deg,
+            details.update(rotation_inlier_fraction=rot.inlier_fraction, rotation_residual_deg=rot.residual_deg,
                            rotation_threshold_deg=thr, solver="lines")  # fmt: skip
-            pnp_rays = top_rays_one_per_gaussian(scores, rays.gaussian, model.cfg.pnp_top_k)
-            pnp_pix = soft_argmax_pixels(model.logits(patches, rays=pnp_rays)[1][0], patches)
-            pnp = solve_pnp(rays.means[pnp_rays].double().cpu().numpy(), pnp_pix.double().cpu().numpy(),
-                            K.double().cpu().numpy(), PnPConfig(reprojection_px=model.cfg.pnp_threshold_patches * patch_px,
-                                                                min_inliers=model.cfg.pnp_min_inliers))  # fmt: skip
-            details.update(pnp_inliers=pnp.num_inliers, pnp_correspondences=pnp.num_correspondences)
-            frac = pnp.num_inliers / max(1, pnp.num_correspondences)
-            shift = float(np.linalg.norm(pnp.c2w_cv[:3, 3] - centre.cpu().numpy())) if pnp.ok else float("inf")
-            details.update(pnp_shift_m=shift)
-            if pnp.ok and frac >= model.cfg.pnp_min_inlier_fraction and shift <= model.cfg.pnp_max_shift * float(model.scale):
-                c2w = pnp.c2w_cv.astype(np.float64)
-                details["solver"] = "pnp"
-                return PoseEstimate(True, c2w, frac, mode, details=details)
-            details["pnp_failure"] = pnp.failure or "inlier fraction or shift from the line centre out of bounds"
     except (DegenerateLinesError, DegenerateRotationError) as err:
         return _failure(mode, str(err))
     c2w = c2w_from_rotation_centre(R, centre).cpu().numpy().astype(np.float64)

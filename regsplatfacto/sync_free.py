@@ -1,0 +1,60 @@
+"""Sync-free stand-ins for the pieces of splatfacto's training step that make the host wait for the GPU.
+
+A host sync in every step (a data-dependent shape, a tensor read back) stalls the host until the
+GPU has caught up, so it cannot queue the rest of the step and the next one meanwhile; on a GPU
+the step then costs host time plus GPU time instead of about the larger of the two. Each stand-in
+computes the same numbers as the original with fixed shapes:
+
+- `SyncFreeDefaultStrategy`: gsplat 1.4's `DefaultStrategy._update_state` selects the visible
+  Gaussians with `torch.where`; here the same sums are masked.
+- `PSNR`: torchmetrics' `PeakSignalNoiseRatio` (as splatfacto calls it in `get_metrics_dict`)
+  syncs its state at every call; here it is one tensor expression.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import Any, Dict
+
+import torch
+from gsplat.strategy import DefaultStrategy
+
+
+@dataclass
+class SyncFreeDefaultStrategy(DefaultStrategy):
+    """`DefaultStrategy` whose running statistics (screen-space gradient norm, view count and the
+    largest normalised 2D radius of every Gaussian) are masked sums rather than index_add over the
+    visible set. Packed rasterization keeps gsplat's own update."""
+
+    @classmethod
+    def from_strategy(cls, strategy: DefaultStrategy) -> "SyncFreeDefaultStrategy":
+        return cls(**{f.name: getattr(strategy, f.name) for f in fields(DefaultStrategy)})
+
+    def _update_state(self, params, state: Dict[str, Any], info: Dict[str, Any], packed: bool = False):
+        if packed:
+            return super()._update_state(params, state, info, packed=packed)
+        grad = info[self.key_for_gradient].absgrad if self.absgrad else info[self.key_for_gradient].grad  # [C, N, 2]
+        radii = info["radii"]  # [C, N]
+        if radii.dim() != 2:
+            raise ValueError(f"expected radii [C, N] (gsplat 1.4), got {tuple(radii.shape)}")
+        n = len(params["means"])
+        for key in ("grad2d", "count") + (("radii",) if self.refine_scale2d_stop_iter > 0 else ()):
+            if state[key] is None:
+                state[key] = torch.zeros(n, device=grad.device)
+        seen = radii > 0  # [C, N]
+        # gsplat's normalisation to [-1, 1] screen space, per axis
+        norm = torch.hypot(grad[..., 0] * (info["width"] / 2.0 * info["n_cameras"]),
+                           grad[..., 1] * (info["height"] / 2.0 * info["n_cameras"]))  # fmt: skip
+        state["grad2d"] += (norm * seen).sum(0)
+        state["count"] += seen.sum(0)
+        if self.refine_scale2d_stop_iter > 0:  # unseen Gaussians have radius 0: no effect on the max
+            largest = radii.amax(0).to(state["radii"].dtype) / float(max(info["width"], info["height"]))
+            torch.maximum(state["radii"], largest, out=state["radii"])
+
+
+class PSNR(torch.nn.Module):
+    """10 log10(1 / MSE) over all elements of two images in [0, 1] (any equal shapes): torchmetrics'
+    `PeakSignalNoiseRatio(data_range=1.0)` as splatfacto uses it, returned as a 0-d tensor."""
+
+    def forward(self, preds: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        return -10.0 * torch.log10((preds - target).square().mean())
