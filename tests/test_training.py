@@ -161,11 +161,35 @@ def test_recon_command(runs, tmp_path):
     assert "Table I" in proc.stdout and "3DGS + MVSA + LiDAR + Chamfer (ours)" in proc.stdout
 
 
-def test_reloc_eval_end_to_end(runs, tmp_path):
+def test_render_at_a_pose_is_the_keyframe_render(runs):
+    """`TrainedSubmap.render_rgb` from a keyframe's OpenCV pose and intrinsics reproduces the
+    model's own render of that keyframe camera (the GL/CV and intrinsics plumbing of the panels)."""
+    from regsplatfacto.geometry import c2w_cv_from_gl
+    from reloc.eval.localize import EvalConfig, TrainedSubmap
+    from reloc.mapdata import SubmapEntry
+
+    world = runs["regsplatfacto"].parents[4] / "world"
+    sm = TrainedSubmap(runs["regsplatfacto"], SubmapEntry("submap_001", world / "submap_001", np.eye(4)), EvalConfig())
+    cam = sm.pipeline.datamanager.train_dataset.cameras[2:3]
+    with torch.no_grad():
+        expected = sm.pipeline.model.get_outputs_for_camera(cam)["rgb"].numpy()
+    c2w_gl = np.eye(4)
+    c2w_gl[:3] = cam.camera_to_worlds[0].numpy()
+    K = cam.get_intrinsics_matrices()[0].numpy()
+    got = sm.render_rgb(c2w_cv_from_gl(c2w_gl), K, int(cam.width), int(cam.height))
+    assert got.shape == expected.shape and got.dtype == np.uint8
+    assert np.abs(got / 255.0 - expected).max() <= 0.5 / 255 + 1e-4
+    assert expected.std() > 0.02  # a real image, not a blank one
+
+
+def test_reloc_eval_end_to_end(runs, metrics, tmp_path):
     """index → retrieve → reloc-eval (6DGS trained on the fly, both modes, and PnP) over two
-    variants on the tiny world: every output, a consistent summary, and a rerun that resumes."""
+    variants on the tiny world: every output (with Table I from reloc-recon's metrics, and the
+    qualitative panels), a consistent summary, and a rerun that resumes."""
     outputs = runs["regsplatfacto"].parents[3]
     world = outputs.parent / "world"
+    recon = tmp_path / "recon.json"
+    recon.write_text(json.dumps({str(runs[m]): {"method": m, **metrics[m][1]} for m in ("regsplatfacto", "regsplatfacto-photo")}))
     ret = tmp_path / "retrieval.json"
     for cmd in (["reloc-index", "--map", str(world), "--descriptor", "gist", "--out", str(tmp_path / "index")],
                 ["reloc-retrieve", "--map", str(world), "--queries", str(world / "queries.json"), "--index",
@@ -177,10 +201,11 @@ def test_reloc_eval_end_to_end(runs, tmp_path):
            "--out", str(out), "--variants", "regsplatfacto", "regsplatfacto-photo", "--eval.top-k", "2",
            "--eval.train-missing", "--eval.sixdgs.short-side", "128", "--eval.sixdgs.width", "64",
            "--eval.sixdgs.rays.cells", "12", "--eval.sixdgs.rays.max-gaussians", "200",
-           "--eval.sixdgs-train.steps", "10"]  # fmt: skip
+           "--eval.sixdgs-train.steps", "10", "--recon", str(recon), "--panels", "2"]  # fmt: skip
     proc = subprocess.run(cmd, capture_output=True, text=True, env=ENV)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    for name in ("summary.json", "per_query.csv", "report.md", "pose_errors_per_rank.png", "results.jsonl"):
+    for name in ("summary.json", "per_query.csv", "report.md", "pose_errors_per_rank.png", "results.jsonl",
+                 "table_i.png", "psnr_vs_chamfer.png"):  # fmt: skip
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     n_queries = len(json.loads((world / "queries.json").read_text())["queries"])
     lines = (out / "results.jsonl").read_text().splitlines()
@@ -193,6 +218,14 @@ def test_reloc_eval_end_to_end(runs, tmp_path):
             assert set(m) == {"10m_15deg", "2m_10deg"} and all(0.0 <= v <= 1.0 for v in m.values())
             assert m["2m_10deg"] <= m["10m_15deg"]
     assert (runs["regsplatfacto"].parent / "sixdgs" / "effnet_lite0.pt").is_file()  # saved next to the checkpoint
+    assert [r["method"] for r in summary["table_i"]] == ["regsplatfacto-photo", "regsplatfacto"]  # the paper's order
+    assert summary["table_i"][1]["chamfer"] == pytest.approx(metrics["regsplatfacto"][1]["chamfer"])
+    for variant in ("regsplatfacto", "regsplatfacto-photo"):
+        for method in ("6dgs-improved", "6dgs-paper", "pnp"):
+            (panel,) = summary["panels"][variant][method]
+            assert (out / "panels" / panel).stat().st_size > 0 and f"panels/{panel}" in (out / "report.md").read_text()
+    ok = [c for line in lines for c in json.loads(line)["candidates"] if c["ok"]]
+    assert ok and all(np.array(c["c2w_cv"]).shape == (4, 4) for c in ok)  # estimates are kept for the panels
     # A rerun finds every record and adds none.
     proc = subprocess.run(cmd, capture_output=True, text=True, env=ENV)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]

@@ -1,10 +1,12 @@
 """`reloc-eval --map DIR --retrieval FILE --runs DIR... --out OUT`: relocalize every query of the
 map against its retrieved candidate submaps with each method (6DGS improved / paper, PnP), for
-every trained variant found under --runs, and write OUT/summary.json, per_query.csv, report.md and
-pose_errors_per_rank.png. Per-query results stream to OUT/results.jsonl; a rerun resumes."""
+every trained variant found under --runs, and write OUT/summary.json, per_query.csv, report.md,
+pose_errors_per_rank.png, qualitative panels (OUT/panels/) and, with --recon (reloc-recon's JSON),
+Table I and PSNR vs Chamfer. Per-query results stream to OUT/results.jsonl; a rerun resumes."""
 
 from __future__ import annotations
 
+import json
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,6 +17,7 @@ from rich.table import Table
 
 from regsplatfacto.data.submap import SubmapFormatError
 from reloc.eval.localize import EvalConfig, evaluate
+from reloc.eval.panels import render_panels
 from reloc.eval.report import write_outputs
 from reloc.retrieval.weights import MissingWeightsError, WeightsFormatError
 
@@ -32,6 +35,10 @@ class EvalCommand:
     """queries.json (default: MAP/queries.json)."""
     variants: list[str] | None = None
     """Only these variants (default: every variant found)."""
+    recon: Path | None = None
+    """reloc-recon's JSON for these runs: adds Table I and PSNR vs Chamfer to the report."""
+    panels: int = 4
+    """Queries per (variant, method) in the qualitative panels (0: none)."""
     eval: EvalConfig = field(default_factory=EvalConfig)
 
 
@@ -39,8 +46,14 @@ def main() -> None:
     cmd = tyro.cli(EvalCommand, description=__doc__)
     console = Console()
     try:
+        recon = None
+        if cmd.recon is not None:
+            if not cmd.recon.is_file():
+                raise FileNotFoundError(f"{cmd.recon}: no such reloc-recon file")
+            recon = json.loads(cmd.recon.read_text())
         records = evaluate(cmd.map, cmd.retrieval, cmd.runs, cmd.out, cmd.eval, cmd.queries, cmd.variants)
-        summary = write_outputs(records, cmd.out, cmd.eval.top_k)
+        panels = render_panels(records, cmd.map, cmd.runs, cmd.out, cmd.eval, cmd.queries, cmd.panels) if cmd.panels > 0 else None
+        summary = write_outputs(records, cmd.out, cmd.eval.top_k, recon, panels)
     except (SubmapFormatError, MissingWeightsError, WeightsFormatError, ValueError, FileNotFoundError) as err:
         console.print(f"[red]reloc-eval: {err}")
         sys.exit(1)

@@ -22,7 +22,7 @@ import torch
 from PIL import Image
 from rich.progress import Progress
 
-from regsplatfacto.geometry import c2w_cv_from_gl
+from regsplatfacto.geometry import c2w_cv_from_gl, c2w_gl_from_cv
 from reloc.eval.pose_recall import pose_errors
 from reloc.mapdata import Query, SubmapEntry, load_map, load_queries
 from reloc.pose.backbone import make_backbone
@@ -66,7 +66,7 @@ def find_runs(folders: list[Path]) -> dict[tuple[str, str], Path]:
     return runs
 
 
-class _Submap:
+class TrainedSubmap:
     """One trained (submap, variant): the pipeline, its keyframe cameras and the 6DGS module, loaded once."""
 
     def __init__(self, run: Path, entry: SubmapEntry, cfg: EvalConfig):
@@ -94,6 +94,18 @@ class _Submap:
                                      self.cfg.device, source={"run_config": str(self.run), "checkpoint_step": self.step})  # fmt: skip
             self._sixdgs = (model, make_backbone(model.cfg.backbone, model.cfg.short_side, device=self.cfg.device))
         return self._sixdgs
+
+    @torch.no_grad()
+    def render_rgb(self, c2w_cv: np.ndarray, K: np.ndarray, width: int, height: int) -> np.ndarray:
+        """`[height, width, 3]` uint8 render of the Gaussians from camera-to-submap `c2w_cv [4, 4]`
+        (OpenCV axes) with pixel intrinsics `K`."""
+        from nerfstudio.cameras.cameras import Cameras
+
+        c2w_gl = torch.tensor(c2w_gl_from_cv(np.asarray(c2w_cv, np.float64))[:3], dtype=torch.float32)
+        cam = Cameras(camera_to_worlds=c2w_gl[None], fx=float(K[0, 0]), fy=float(K[1, 1]), cx=float(K[0, 2]),
+                      cy=float(K[1, 2]), width=int(width), height=int(height)).to(self.pipeline.model.device)  # fmt: skip
+        rgb = self.pipeline.model.get_outputs_for_camera(cam)["rgb"]
+        return (rgb.clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy()
 
     @torch.no_grad()
     def reference(self, frame: str) -> Reference:
@@ -148,13 +160,13 @@ def evaluate(map_root: Path, retrieval: Path, run_folders: list[Path], out: Path
     variants = variants or all_variants
     results_path = out / "results.jsonl"
     done = {(r["variant"], r["method"], r["query"]) for r in _records(results_path)}
-    loaded: dict[tuple[str, str], _Submap] = {}
+    loaded: dict[tuple[str, str], TrainedSubmap] = {}
 
-    def submap(name: str, variant: str) -> Optional[_Submap]:
+    def submap(name: str, variant: str) -> Optional[TrainedSubmap]:
         if (name, variant) not in runs:
             return None
         if (name, variant) not in loaded:
-            loaded[(name, variant)] = _Submap(runs[(name, variant)], entries[name], cfg)
+            loaded[(name, variant)] = TrainedSubmap(runs[(name, variant)], entries[name], cfg)
         return loaded[(name, variant)]
 
     todo = [(v, m, q) for v in variants for m in cfg.methods for q in queries if (v, m, q) not in done]
@@ -179,7 +191,8 @@ def _localize(q: Query, retrieved: dict, variant: str, method: str, submap, matc
     rows = []
     for cand in retrieved["candidates"][: cfg.top_k]:
         row = {"rank": cand["rank"], "submap": cand["submap"], "relevant": cand["submap"] in q.relevant_submaps,
-               "ok": False, "t_err_m": None, "r_err_deg": None, "confidence": 0.0, "ms": None, "failure": ""}  # fmt: skip
+               "ok": False, "t_err_m": None, "r_err_deg": None, "confidence": 0.0, "ms": None, "failure": "",
+               "c2w_cv": None}  # fmt: skip
         sm = submap(cand["submap"], variant)
         if sm is None:
             row["failure"] = f"no {variant} run of {cand['submap']}"
@@ -199,7 +212,7 @@ def _localize(q: Query, retrieved: dict, variant: str, method: str, submap, matc
         row["ms"] = 1e3 * (time.perf_counter() - start)
         if ok:
             t, r = pose_errors(c2w, sm.entry.T_world_submap, gt)
-            row.update(ok=True, t_err_m=t, r_err_deg=r, confidence=float(conf))
+            row.update(ok=True, t_err_m=t, r_err_deg=r, confidence=float(conf), c2w_cv=np.asarray(c2w).tolist())
         else:
             row["failure"] = failure
         rows.append(row)

@@ -46,19 +46,22 @@ def recall(pairs: Iterable[tuple[Optional[float], Optional[float]]], t_m: float,
     return sum(recalled(t, r, t_m, r_deg) for t, r in pairs) / len(pairs)
 
 
-def select(candidates: Sequence[dict], how: str, rank: Optional[int] = None) -> tuple[Optional[float], Optional[float]]:
-    """One query's `(t_err, r_err)` from its per-candidate records (`rank` 1-based, `ok`,
-    `t_err_m`, `r_err_deg`, `confidence`):
+def pick(candidates: Sequence[dict], how: str, rank: Optional[int] = None) -> Optional[dict]:
+    """One query's chosen candidate record (rank 1-based, `ok`, `confidence`), None if none:
     - "rank": the candidate of rank `rank` (None if absent or failed);
-    - "confidence": the successful candidate the method trusts most (ties: the better rank).
-    Best-of-top-K depends on the thresholds: see `recall_best_of`."""
+    - "confidence": the successful candidate the method trusts most (ties: the better rank)."""
     ok = [c for c in candidates if c.get("ok")]
     if how == "rank":
-        c = next((c for c in ok if c["rank"] == rank), None)
-    elif how == "confidence":
-        c = max(ok, key=lambda c: (c["confidence"], -c["rank"]), default=None)
-    else:
-        raise ValueError(f"how must be 'rank' or 'confidence', got {how!r}")
+        return next((c for c in ok if c["rank"] == rank), None)
+    if how == "confidence":
+        return max(ok, key=lambda c: (c["confidence"], -c["rank"]), default=None)
+    raise ValueError(f"how must be 'rank' or 'confidence', got {how!r}")
+
+
+def select(candidates: Sequence[dict], how: str, rank: Optional[int] = None) -> tuple[Optional[float], Optional[float]]:
+    """`(t_err, r_err)` of the candidate `pick` chooses (`t_err_m`, `r_err_deg`; None, None if
+    none). Best-of-top-K depends on the thresholds: see `recall_best_of`."""
+    c = pick(candidates, how, rank)
     return (None, None) if c is None else (c["t_err_m"], c["r_err_deg"])
 
 

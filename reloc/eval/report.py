@@ -1,5 +1,6 @@
-"""`reloc-eval`'s outputs from its records: `summary.json`, `per_query.csv`, `report.md` and the
-per-rank pose-error plot.
+"""`reloc-eval`'s outputs from its records: `summary.json`, `per_query.csv`, `report.md`, the
+per-rank pose-error plot and, given `reloc-recon`'s JSON, Table I (`table_i.png`) and PSNR against
+Chamfer (`psnr_vs_chamfer.png`).
 
 summary.json:
     {"queries": N (with a relevant submap), "hard_negatives": queries with none (not in recall),
@@ -9,7 +10,10 @@ summary.json:
      "per_rank": {VARIANT: {METHOD: {"1": {...}, "2": ...}}},       the candidate of that rank alone
      "failures": {VARIANT: {METHOD: fraction of query-candidates without an estimate}},
      "median_errors": {VARIANT: {METHOD: {"t_m": ..., "r_deg": ...}}},  of the confidence pick (recalled or not)
-     "ms_per_candidate": {VARIANT: {METHOD: median}}}
+     "ms_per_candidate": {VARIANT: {METHOD: median}},
+     "table_i": [{"method", "label", "submaps", "chamfer", "psnr", "ssim", "lpips", "gaussians"}, ...]
+                                                                    only given reloc-recon's JSON
+     "panels": {VARIANT: {METHOD: [png file names]}}}               only when panels were rendered
 Recall is a fraction in [0, 1].
 """
 
@@ -24,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from reloc.eval.pose_recall import DEFAULT_THRESHOLDS, recall, recall_best_of, select, threshold_key
+from reloc.eval.table_i import plot_psnr_vs_chamfer, plot_table_i, table_i_rows
 
 
 def summarise(records: list[dict], top_k: int, thresholds=DEFAULT_THRESHOLDS) -> dict:
@@ -115,11 +120,32 @@ def write_markdown(summary: dict, path: Path) -> None:
                          + f" | {fmt(med['t_m'], '.2f')} | {fmt(med['r_deg'], '.1f')} | "
                          f"{summary['failures'][variant][method]:.2f} | {fmt(summary['ms_per_candidate'][variant][method], '.1f')} |")  # fmt: skip
     lines += ["", "![pose errors per rank](pose_errors_per_rank.png)", ""]
+    if summary.get("table_i"):
+        lines += ["## Table I: reconstruction quality (mean over submaps)", "",
+                  "| variant | submaps | Chamfer (m) ↓ | PSNR ↑ | SSIM ↑ | LPIPS ↓ | Gaussians |", "|---" * 7 + "|"]  # fmt: skip
+        for r in summary["table_i"]:
+            lpips = "n/a" if r["lpips"] is None else f"{r['lpips']:.3f}"
+            lines.append(f"| {r['label']} | {r['submaps']} | {r['chamfer']:.3f} | {r['psnr']:.2f} | {r['ssim']:.3f} | "
+                         f"{lpips} | {r['gaussians']:,.0f} |")  # fmt: skip
+        lines += ["", "![Table I](table_i.png)", "", "![PSNR vs Chamfer](psnr_vs_chamfer.png)", ""]
+    for variant, methods in summary.get("panels", {}).items():
+        for method, files in methods.items():
+            lines += [f"## Qualitative: {variant}, {method} (query | render at ground truth | render at the estimate)", ""]
+            lines += [f"![{f}](panels/{f})" for f in files] + [""]
     path.write_text("\n".join(lines))
 
 
-def write_outputs(records: list[dict], out: Path, top_k: int) -> dict:
+def write_outputs(records: list[dict], out: Path, top_k: int, recon: dict | None = None,
+                  panels: dict | None = None) -> dict:
+    """Every output file; `recon`: reloc-recon's JSON (adds Table I and PSNR vs Chamfer);
+    `panels`: `{variant: {method: [file names under out/panels]}}` from `render_panels`."""
     summary = summarise(records, top_k)
+    if recon:
+        summary["table_i"] = table_i_rows(recon)
+        plot_table_i(summary["table_i"], out / "table_i.png")
+        plot_psnr_vs_chamfer(recon, out / "psnr_vs_chamfer.png")
+    if panels:
+        summary["panels"] = panels
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     write_csv(records, out / "per_query.csv")
     plot_per_rank(records, top_k, out / "pose_errors_per_rank.png")
