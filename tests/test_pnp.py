@@ -8,7 +8,7 @@ from PIL import Image
 
 from regsplatfacto.data.submap import load_submap
 from regsplatfacto.geometry import c2w_cv_from_gl, project_points, rigid, rotation_angle_deg, yaw_pitch_roll_matrix
-from reloc.pose.features import SiftMatcher, make_matcher
+from reloc.pose.features import CachingMatcher, SiftMatcher, make_matcher
 from reloc.pose.pnp import PnPConfig, Reference, estimate_pose_pnp, lift_keypoints, solve_pnp
 
 W, H = 160, 120
@@ -107,3 +107,15 @@ def test_too_few_matches_is_a_failure_result_not_an_error():
 def test_unknown_matcher_name_is_a_clear_error():
     with pytest.raises(ValueError, match="unknown matcher 'superglue'.*available: \\['aliked-lightglue', 'disk-lightglue', 'sift'\\]"):
         make_matcher("superglue")
+
+
+def test_caching_matcher_extracts_each_image_once():
+    rng = np.random.default_rng(0)
+    a, b = (rng.random((H, W, 3)) * 255).astype(np.uint8), (rng.random((H, W, 3)) * 255).astype(np.uint8)
+    cached = CachingMatcher(SiftMatcher(), size=1)
+    fa = cached.extract(a)
+    assert cached.extract(a.copy()) is fa  # same content, another array: the cached features
+    np.testing.assert_array_equal(fa.keypoints, SiftMatcher().extract(a).keypoints)
+    fb = cached.extract(b)
+    assert fb is not fa and cached.extract(a) is not fa  # size 1: b evicted a
+    assert cached.match(fa, fa).shape[1] == 2

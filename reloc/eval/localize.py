@@ -26,7 +26,7 @@ from regsplatfacto.geometry import c2w_cv_from_gl, c2w_gl_from_cv
 from reloc.eval.pose_recall import pose_errors
 from reloc.mapdata import Query, SubmapEntry, load_map, load_queries
 from reloc.pose.backbone import make_backbone
-from reloc.pose.features import make_matcher
+from reloc.pose.features import CachingMatcher, make_matcher
 from reloc.pose.pnp import PnPConfig, Reference, estimate_pose_pnp
 from reloc.pose.scene import GaussianScene
 from reloc.pose.sixdgs import SixDGSConfig, estimate_pose
@@ -170,7 +170,8 @@ def evaluate(map_root: Path, retrieval: Path, run_folders: list[Path], out: Path
         return loaded[(name, variant)]
 
     todo = [(v, m, q) for v in variants for m in cfg.methods for q in queries if (v, m, q) not in done]
-    matcher = functools.cache(lambda: make_matcher(cfg.pnp.matcher, **cfg.pnp.matcher_kwargs))  # built once, if used
+    # Built once, if used; the keyframes' features are extracted once, not once per query.
+    matcher = functools.cache(lambda: CachingMatcher(make_matcher(cfg.pnp.matcher, **cfg.pnp.matcher_kwargs)))
     with open(results_path, "a") as sink, Progress() as bar:
         task = bar.add_task("relocalizing", total=len(todo))
         for variant, method, qname in todo:
