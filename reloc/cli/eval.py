@@ -16,7 +16,7 @@ from rich.console import Console
 from rich.table import Table
 
 from regsplatfacto.data.submap import SubmapFormatError
-from reloc.eval.localize import EvalConfig, evaluate
+from reloc.eval.localize import EvalConfig, TrainedSubmaps, evaluate
 from reloc.eval.panels import render_panels
 from reloc.eval.report import write_outputs
 from reloc.retrieval.weights import MissingWeightsError, WeightsFormatError
@@ -51,8 +51,9 @@ def main() -> None:
             if not cmd.recon.is_file():
                 raise FileNotFoundError(f"{cmd.recon}: no such reloc-recon file")
             recon = json.loads(cmd.recon.read_text())
-        records = evaluate(cmd.map, cmd.retrieval, cmd.runs, cmd.out, cmd.eval, cmd.queries, cmd.variants)
-        panels = render_panels(records, cmd.map, cmd.runs, cmd.out, cmd.eval, cmd.queries, cmd.panels) if cmd.panels > 0 else None
+        submaps = TrainedSubmaps(cmd.map, cmd.runs, cmd.eval)  # loaded once, for the poses and the panels
+        records = evaluate(cmd.map, cmd.retrieval, cmd.runs, cmd.out, cmd.eval, cmd.queries, cmd.variants, submaps)
+        panels = render_panels(records, cmd.map, submaps, cmd.out, cmd.queries, cmd.panels) if cmd.panels > 0 else None
         summary = write_outputs(records, cmd.out, cmd.eval.top_k, recon, panels)
     except (SubmapFormatError, MissingWeightsError, WeightsFormatError, ValueError, FileNotFoundError) as err:
         console.print(f"[red]reloc-eval: {err}")

@@ -127,6 +127,28 @@ class TrainedSubmap:
         raise KeyError(f"{self.run}: keyframe {frame!r} is in neither split of the run's data")
 
 
+class TrainedSubmaps:
+    """The runs under some folders, each loaded (`TrainedSubmap`) the first time it is asked for."""
+
+    def __init__(self, map_root: Path, run_folders: list[Path], cfg: EvalConfig):
+        self.entries = {e.name: e for e in load_map(map_root)}
+        self.runs = find_runs(run_folders)
+        self.cfg = cfg
+        self._loaded: dict[tuple[str, str], TrainedSubmap] = {}
+
+    @property
+    def variants(self) -> list[str]:
+        return sorted({v for _, v in self.runs})
+
+    def get(self, name: str, variant: str) -> Optional[TrainedSubmap]:
+        """Submap `name` as trained by `variant`, None when there is no such run."""
+        if (name, variant) not in self.runs:
+            return None
+        if (name, variant) not in self._loaded:
+            self._loaded[(name, variant)] = TrainedSubmap(self.runs[(name, variant)], self.entries[name], self.cfg)
+        return self._loaded[(name, variant)]
+
+
 def _records(path: Path) -> Iterator[dict]:
     if path.is_file():
         for line in path.read_text().splitlines():
@@ -135,8 +157,10 @@ def _records(path: Path) -> Iterator[dict]:
 
 
 def evaluate(map_root: Path, retrieval: Path, run_folders: list[Path], out: Path, cfg: EvalConfig = EvalConfig(),
-             queries_file: Optional[Path] = None, variants: Optional[list[str]] = None) -> list[dict]:  # fmt: skip
-    """Run (or resume) the evaluation; returns every record of `out/results.jsonl`."""
+             queries_file: Optional[Path] = None, variants: Optional[list[str]] = None,
+             submaps: Optional[TrainedSubmaps] = None) -> list[dict]:  # fmt: skip
+    """Run (or resume) the evaluation; returns every record of `out/results.jsonl`. `submaps`: the
+    loaded runs to use (and share with `render_panels`), by default loaded from `run_folders`."""
     out.mkdir(parents=True, exist_ok=True)
     settings = {"map": str(Path(map_root).resolve()), "retrieval": str(Path(retrieval).resolve()),
                 "config": json.loads(json.dumps(asdict(cfg), default=str))}  # fmt: skip
@@ -148,27 +172,16 @@ def evaluate(map_root: Path, retrieval: Path, run_folders: list[Path], out: Path
     if unknown:
         raise ValueError(f"unknown methods {sorted(unknown)}; choose from {METHODS}")
 
-    entries = {e.name: e for e in load_map(map_root)}
-    queries = {q.name: q for q in load_queries(map_root, queries_file, list(entries.values()))}
+    submaps = submaps or TrainedSubmaps(map_root, run_folders, cfg)
+    queries = {q.name: q for q in load_queries(map_root, queries_file, list(submaps.entries.values()))}
     ret = json.loads(Path(retrieval).read_text())
     by_query = {r["query"]: r for r in ret["queries"]}
     missing = sorted(set(queries) - set(by_query))
     if missing:
         raise ValueError(f"{retrieval}: has no candidates for queries {missing[:5]}; rerun reloc-retrieve on them")
-    runs = find_runs(run_folders)
-    all_variants = sorted({v for _, v in runs})
-    variants = variants or all_variants
+    variants = variants or submaps.variants
     results_path = out / "results.jsonl"
     done = {(r["variant"], r["method"], r["query"]) for r in _records(results_path)}
-    loaded: dict[tuple[str, str], TrainedSubmap] = {}
-
-    def submap(name: str, variant: str) -> Optional[TrainedSubmap]:
-        if (name, variant) not in runs:
-            return None
-        if (name, variant) not in loaded:
-            loaded[(name, variant)] = TrainedSubmap(runs[(name, variant)], entries[name], cfg)
-        return loaded[(name, variant)]
-
     todo = [(v, m, q) for v in variants for m in cfg.methods for q in queries if (v, m, q) not in done]
     # Built once, if used; the keyframes' features are extracted once, not once per query.
     matcher = functools.cache(lambda: CachingMatcher(make_matcher(cfg.pnp.matcher, **cfg.pnp.matcher_kwargs)))
@@ -178,14 +191,15 @@ def evaluate(map_root: Path, retrieval: Path, run_folders: list[Path], out: Path
             q = queries[qname]
             record = {"variant": variant, "method": method, "query": qname, "revisit": q.revisit,
                       "relevant_submaps": list(q.relevant_submaps),
-                      "candidates": _localize(q, by_query[qname], variant, method, submap, matcher, cfg)}  # fmt: skip
+                      "candidates": _localize(q, by_query[qname], variant, method, submaps, matcher, cfg)}  # fmt: skip
             sink.write(json.dumps(record) + "\n")
             sink.flush()
             bar.advance(task)
     return list(_records(results_path))
 
 
-def _localize(q: Query, retrieved: dict, variant: str, method: str, submap, matcher, cfg: EvalConfig) -> list[dict]:
+def _localize(q: Query, retrieved: dict, variant: str, method: str, submaps: TrainedSubmaps, matcher,
+              cfg: EvalConfig) -> list[dict]:  # fmt: skip
     image = np.asarray(Image.open(q.image_path).convert("RGB"))
     K = q.intrinsics.K()
     gt = c2w_cv_from_gl(q.c2w_gl_world)
@@ -194,7 +208,7 @@ def _localize(q: Query, retrieved: dict, variant: str, method: str, submap, matc
         row = {"rank": cand["rank"], "submap": cand["submap"], "relevant": cand["submap"] in q.relevant_submaps,
                "ok": False, "t_err_m": None, "r_err_deg": None, "confidence": 0.0, "ms": None, "failure": "",
                "c2w_cv": None}  # fmt: skip
-        sm = submap(cand["submap"], variant)
+        sm = submaps.get(cand["submap"], variant)
         if sm is None:
             row["failure"] = f"no {variant} run of {cand['submap']}"
             rows.append(row)

@@ -18,24 +18,23 @@ from PIL import Image
 from rich.progress import track
 
 from regsplatfacto.geometry import c2w_cv_from_gl, invert_rigid
-from reloc.eval.localize import EvalConfig, TrainedSubmap, find_runs
+from reloc.eval.localize import TrainedSubmaps
 from reloc.eval.pose_recall import pick
-from reloc.mapdata import load_map, load_queries
+from reloc.mapdata import load_queries
 
 
-def render_panels(records: list[dict], map_root: Path, run_folders: list[Path], out: Path, cfg: EvalConfig = EvalConfig(),
+def render_panels(records: list[dict], map_root: Path, submaps: TrainedSubmaps, out: Path,
                   queries_file: Optional[Path] = None, count: int = 4) -> dict:  # fmt: skip
     """Render the panels of the first `count` queries (by name) with a relevant submap, per
-    (variant, method) in `records`; returns `{variant: {method: [file names under out/panels]}}`."""
+    (variant, method) in `records`, from `submaps` (those `evaluate` used); returns
+    `{variant: {method: [file names under out/panels]}}`."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    entries = {e.name: e for e in load_map(map_root)}
+    entries = submaps.entries
     queries = {q.name: q for q in load_queries(map_root, queries_file, list(entries.values()))}
-    runs = find_runs(run_folders)
-    loaded: dict[tuple[str, str], TrainedSubmap] = {}
     groups: dict[tuple[str, str], list[dict]] = defaultdict(list)
     for r in records:
         if r["relevant_submaps"]:
@@ -47,11 +46,9 @@ def render_panels(records: list[dict], map_root: Path, run_folders: list[Path], 
         for r in sorted(recs, key=lambda r: r["query"])[:count]:
             q, c = queries[r["query"]], pick(r["candidates"], "confidence")
             name = c["submap"] if c is not None else r["relevant_submaps"][0]
-            if (name, variant) not in runs:
+            sm = submaps.get(name, variant)
+            if sm is None:
                 continue
-            if (name, variant) not in loaded:
-                loaded[(name, variant)] = TrainedSubmap(runs[(name, variant)], entries[name], cfg)
-            sm = loaded[(name, variant)]
             K, w, h = q.intrinsics.K(), q.intrinsics.width, q.intrinsics.height
             gt_cv = c2w_cv_from_gl(invert_rigid(entries[name].T_world_submap) @ q.c2w_gl_world)
             estimate = None if c is None or c.get("c2w_cv") is None else sm.render_rgb(np.array(c["c2w_cv"]), K, w, h)

@@ -251,7 +251,7 @@ def estimate_pose(model: SixDGS, patches: PatchFeatures, K: Tensor, mode: Mode =
 
     Args:
         patches: the query's `PatchFeatures` (B = 1) from the model's backbone.
-        K: `[3, 3]` the query's pixel intrinsics (centres at +0.5); only `improved` uses it.
+        K: `[3, 3]` the query's pixel intrinsics (centres at +0.5; any device); only `improved` uses it.
     """
     if mode not in ("paper", "improved"):
         raise ValueError(f"mode must be 'paper' or 'improved', got {mode!r}")
@@ -263,7 +263,6 @@ def estimate_pose(model: SixDGS, patches: PatchFeatures, K: Tensor, mode: Mode =
     logits = model.score_logits(tokens)[0]  # [M, N]
     scores = ray_scores(logits)
     rays = model.rays
-    K = torch.as_tensor(K, device=rays.origins.device)
     # One ranking serves both: the top_k solve rays are the head of the (sorted) PnP rays.
     ranked = top_rays_one_per_gaussian(scores, rays.gaussian, max(cfg.top_k, cfg.pnp_top_k if mode == "improved" else 0))
     top = ranked[: cfg.top_k]
@@ -293,7 +292,7 @@ def estimate_pose(model: SixDGS, patches: PatchFeatures, K: Tensor, mode: Mode =
             pix = soft_argmax_pixels(model.match_logits(tokens, ranked)[0], patches).double().cpu()  # [len(ranked), 2]
             means = rays.means[ranked].double().cpu()
             patch_px = float((patches.pixels[1] - patches.pixels[0]).abs().max()) if M > 1 else 1.0
-            Kh = K.double().cpu()
+            Kh = torch.as_tensor(K).double().cpu()  # on the host, with the solvers
             # PnP on the correspondences, accepted when it agrees with the line centre; tried first
             # because when it is accepted the lines' rotation is not needed.
             pnp = solve_pnp(means[: cfg.pnp_top_k].numpy(), pix[: cfg.pnp_top_k].numpy(), Kh.numpy(),
