@@ -1,6 +1,7 @@
 """Qualitative panels of a `reloc-eval` run: for a few queries per (variant, method), the query
 image, the Gaussians rendered at the ground-truth pose and rendered at the estimate, in the
-submap the method picked by its confidence (the first relevant submap when it picked none).
+submap the method picked by its confidence (when it picked none, the first relevant submap with a
+trained run).
 
 One PNG per (variant, method) under `OUT/panels/`, a row per query; the estimate column says
 why there is none when the method failed.
@@ -45,10 +46,11 @@ def render_panels(records: list[dict], map_root: Path, submaps: TrainedSubmaps, 
         rows = []
         for r in sorted(recs, key=lambda r: r["query"])[:count]:
             q, c = queries[r["query"]], pick(r["candidates"], "confidence")
-            name = c["submap"] if c is not None else r["relevant_submaps"][0]
-            sm = submaps.get(name, variant)
-            if sm is None:
+            trained = [s for s in r["relevant_submaps"] if submaps.get(s, variant) is not None]
+            name = c["submap"] if c is not None else (trained[0] if trained else None)
+            if name is None:
                 continue
+            sm = submaps.get(name, variant)
             K, w, h = q.intrinsics.K(), q.intrinsics.width, q.intrinsics.height
             gt_cv = c2w_cv_from_gl(invert_rigid(entries[name].T_world_submap) @ q.c2w_gl_world)
             estimate = None if c is None or c.get("c2w_cv") is None else sm.render_rgb(np.array(c["c2w_cv"]), K, w, h)
