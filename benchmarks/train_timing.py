@@ -128,7 +128,7 @@ def _summary(block_ms: list[float]) -> dict:
 
 
 def run(method: str, data: Path, steps: int, out: Path, overrides: list[str], profile_steps: set[int],
-        partial: Path | None = None, cprofile: Path | None = None) -> dict:
+        partial: Path | None = None, cprofile: Path | None = None, metrics: bool = True) -> dict:
     from nerfstudio.engine.trainer import Trainer
 
     from reloc.eval.recon import reconstruction_metrics
@@ -195,9 +195,15 @@ def run(method: str, data: Path, steps: int, out: Path, overrides: list[str], pr
         "peak_gpu_mem_gib": torch.cuda.max_memory_allocated() / 2**30 if cuda else None,
         "config": str(config.get_base_dir() / "config.yml"),
     }  # fmt: skip
-    trainer.pipeline.eval()
-    result.update(reconstruction_metrics(trainer.pipeline))
+    result["gaussians"] = int(trainer.pipeline.model.means.shape[0])
+    if metrics:
+        trainer.pipeline.eval()
+        result.update(reconstruction_metrics(trainer.pipeline))
     return result
+
+
+def _device() -> str:
+    return torch.cuda.get_device_name() if torch.cuda.is_available() else "CPU"
 
 
 def main() -> None:
@@ -214,23 +220,28 @@ def main() -> None:
                         help="print a torch.profiler table of these steps (their time is not representative)")
     parser.add_argument("--cprofile", type=Path, default=None, metavar="FILE",
                         help="run under cProfile, print the top functions and dump FILE_<method> stats")
+    parser.add_argument("--no-metrics", action="store_true", help="skip the Table I metrics after training (timing only)")
     args = parser.parse_args()
     _patch_nerfstudio_for_offline_splatfacto()
     import regsplatfacto.method_configs  # noqa: F401  (registers the plugin before nerfstudio's registry is read)
 
-    rows = [run(m, args.data, args.steps, args.out, args.set, set(args.profile), args.partial, args.cprofile)
-            for m in args.methods]
-    device = torch.cuda.get_device_name() if torch.cuda.is_available() else "CPU"
+    rows = []
+    for m in args.methods:  # the JSON is rewritten after each method, so a later cut keeps the earlier ones
+        partial = args.partial and args.partial.with_name(f"{args.partial.stem}_{m}{args.partial.suffix}")
+        rows.append(run(m, args.data, args.steps, args.out, args.set, set(args.profile), partial, args.cprofile,
+                        not args.no_metrics))
+        if args.json:
+            args.json.write_text(json.dumps({"device": _device(), "torch": torch.__version__, "runs": rows}, indent=1))
+    device = _device()
     table = Table(title=f"training on {args.data.name}, {args.steps} steps, {device}")
     for col in ("method", "wall s", "ms/iter (median)", "peak GiB", "Gaussians", "Chamfer m", "PSNR", "SSIM"):
         table.add_column(col, justify="right")
     for r in rows:
         mem = f"{r['peak_gpu_mem_gib']:.2f}" if r["peak_gpu_mem_gib"] is not None else "-"
-        table.add_row(r["method"], f"{r['wall_s']:.1f}", f"{r['ms_per_iter_median']:.2f}", mem, f"{r['gaussians']:,}",
-                      f"{r['chamfer']:.3f}", f"{r['psnr']:.2f}", f"{r['ssim']:.3f}")  # fmt: skip
+        quality = [f"{r['chamfer']:.3f}", f"{r['psnr']:.2f}", f"{r['ssim']:.3f}"] if "chamfer" in r else ["-"] * 3
+        table.add_row(r["method"], f"{r['wall_s']:.1f}", "-" if r["ms_per_iter_median"] is None else f"{r['ms_per_iter_median']:.2f}", mem, f"{r['gaussians']:,}",
+                      *quality)  # fmt: skip
     Console(width=160).print(table)
-    if args.json:
-        args.json.write_text(json.dumps({"device": device, "torch": torch.__version__, "runs": rows}, indent=1))
 
 
 if __name__ == "__main__":

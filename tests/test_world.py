@@ -21,6 +21,7 @@ from regsplatfacto.geometry import (
 )
 from reloc.world.config import PRESETS
 from reloc.world.generate import build_terrain, world_rngs
+from reloc.world.trajectory import Pass, RevisitConfig, mapping_path, revisit_passes
 
 
 def _submaps(world):
@@ -122,6 +123,28 @@ def test_queries_and_relevance(tiny_world):
     rev = [q for q in queries if q["revisit"] == "reverse"]
     axes = np.array([c2w_cv_from_gl(np.asarray(q["transform_matrix"]))[:3, 2] for q in rev])
     assert np.all(axes @ T_ws[:3, 0] < 0)
+
+
+def test_repeat_pass_follows_the_mapping_pass_sideways():
+    """The same-heading repeat: driven last, the mapping pass's heading, `repeat_offset` to its left;
+    adding it leaves the other passes as they were."""
+    cfg = PRESETS["small"][1]
+    mapping = Pass("mapping", "mapping", mapping_path(cfg.path, cfg.crop[:2]), 0.0)
+    base = revisit_passes(mapping, RevisitConfig(**{**cfg.revisits.__dict__, "repeat_fraction": 0.0}), np.random.default_rng(3))
+    passes = revisit_passes(mapping, cfg.revisits, np.random.default_rng(3))
+    assert [p.name for p in passes] == [p.name for p in base] + ["repeat"]
+    for a, b in zip(base, passes):
+        np.testing.assert_array_equal(a.xy, b.xy)
+        assert a.t0 == b.t0
+    rep = passes[-1]
+    assert rep.kind == "repeat" and rep.t0 > base[-1].t0 + base[-1].arclength[-1]
+    assert len(rep.xy) == len(mapping.xy)
+    inner = slice(10, -10)  # np.gradient is one-sided at the ends
+    dh = np.angle(np.exp(1j * (rep.heading[inner] - mapping.heading[inner])))
+    assert np.abs(dh).max() < np.radians(2.0)
+    d = rep.xy - mapping.xy
+    left = np.stack([-np.sin(mapping.heading), np.cos(mapping.heading)], -1)
+    np.testing.assert_allclose((d * left).sum(1)[inner], cfg.revisits.repeat_offset, atol=1e-6)
 
 
 def test_same_seed_same_world(tiny_world, tmp_path):

@@ -75,7 +75,7 @@ PRESETS: dict[str, tuple[str, WorldConfig]] = {
             grid=0.25,
             image=ImageConfig(160, 120),
             path=PathConfig(centre=(370.0, 140.0), radius=(100.0, 100.0), start_deg=67.1, length=80.0),
-            revisits=RevisitConfig(crossings=2, crossing_length=24.0, query_spacing=3.0),
+            revisits=RevisitConfig(crossings=2, crossing_length=24.0, query_spacing=3.0, repeat_fraction=1.0),
             submap_length=20.0,
         ),
     ),

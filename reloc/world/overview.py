@@ -13,7 +13,7 @@ from matplotlib.colors import LightSource  # noqa: E402
 
 from reloc.world.terrain import HeightField  # noqa: E402
 
-QUERY_COLOURS = {"reverse": "tab:orange", "crossing": "tab:green", "parallel": "tab:red"}
+QUERY_COLOURS = {"reverse": "tab:orange", "crossing": "tab:green", "parallel": "tab:red", "repeat": "tab:purple"}
 
 
 def submap_box(keyframes_xy_submap: np.ndarray, T_world_submap: np.ndarray, pad: float = 2.0) -> np.ndarray:

@@ -1,5 +1,5 @@
 """Rover paths over the terrain: the forward-driving mapping pass, revisit passes for the queries
-(reverse heading, crossings, a parallel hard-negative pass), terrain-following attitude, keyframe
+(reverse heading, crossings, a parallel hard-negative pass, a same-heading repeat), terrain-following attitude, keyframe
 selection, and camera/LiDAR poses.
 
 Frames: world x east, y north, z up. The rover body is z-up with x forward and y left; cameras
@@ -54,14 +54,18 @@ class RevisitConfig:
     parallel_fraction: float = 0.6
     query_spacing: float = 3.0  # metres between query images on a revisit pass
     gap_s: float = 60.0  # seconds between passes
+    # A same-heading repeat of the mapping pass, shifted sideways (a rover re-driving its route);
+    # driven last, so a world without it has the same other passes and query times.
+    repeat_fraction: float = 0.0  # share of the mapping pass driven again (0: no repeat pass)
+    repeat_offset: float = 1.5  # metres to the left of the mapping pass (negative: right)
 
 
 @dataclass
 class Pass:
     """A driven path sampled every `step` metres."""
 
-    name: str  # "mapping", "reverse", "crossing_0", "parallel", ...
-    kind: str  # "mapping", "reverse", "crossing" or "parallel"
+    name: str  # "mapping", "reverse", "crossing_0", "parallel", "repeat", ...
+    kind: str  # "mapping", "reverse", "crossing", "parallel" or "repeat"
     xy: np.ndarray  # [S, 2]
     t0: float  # seconds at the first sample
 
@@ -115,7 +119,8 @@ def mapping_path(cfg: PathConfig, origin: tuple[float, float]) -> np.ndarray:
 
 
 def revisit_passes(mapping: Pass, cfg: RevisitConfig, rng: np.random.Generator) -> list[Pass]:
-    """Reverse-heading pass, crossings at 60-90 degrees, and a parallel pass, driven after the mapping pass."""
+    """Reverse-heading pass, crossings at 60-90 degrees, a parallel pass and the optional same-heading
+    repeat, driven in that order after the mapping pass."""
     passes: list[Pass] = []
     xy = mapping.xy
     t = mapping.t0 + mapping.arclength[-1]
@@ -139,6 +144,10 @@ def revisit_passes(mapping: Pass, cfg: RevisitConfig, rng: np.random.Generator) 
         start = (len(xy) - n) // 2
         par = _offset(xy[start : start + n], cfg.parallel_offset)
         passes.append(Pass("parallel", "parallel", par, t + cfg.gap_s))
+        t = passes[-1].t0 + passes[-1].arclength[-1]
+    if cfg.repeat_fraction > 0:
+        n = int(len(xy) * cfg.repeat_fraction)
+        passes.append(Pass("repeat", "repeat", _offset(xy[:n], cfg.repeat_offset), t + cfg.gap_s))
     return passes
 
 
