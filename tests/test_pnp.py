@@ -9,7 +9,7 @@ from PIL import Image
 from regsplatfacto.data.submap import load_submap
 from regsplatfacto.geometry import c2w_cv_from_gl, project_points, rigid, rotation_angle_deg, yaw_pitch_roll_matrix
 from reloc.pose.features import CachingMatcher, SiftMatcher, make_matcher
-from reloc.pose.pnp import PnPConfig, Reference, estimate_pose_pnp, lift_keypoints, solve_pnp
+from reloc.pose.pnp import PnPConfig, Reference, estimate_pose_pnp, lift_keypoints, ransac_iterations, solve_pnp
 
 W, H = 160, 120
 K = np.array([[150.0, 0.0, W / 2], [0.0, 150.0, H / 2], [0.0, 0.0, 1.0]])  # pixel centres at +0.5
@@ -56,7 +56,8 @@ def test_lift_keypoints_inverts_projection_at_pixel_centres():
     assert not valid.any()
 
 
-def test_solve_pnp_exact_correspondences_with_30_percent_outliers():
+@pytest.mark.parametrize("solver", ["epnp", "ap3p"])
+def test_solve_pnp_exact_correspondences_with_30_percent_outliers(solver):
     c2w = _pose()
     rng = np.random.default_rng(1)
     cam = np.stack([rng.uniform(-8, 8, 400), rng.uniform(-5, 5, 400), rng.uniform(4, 30, 400)], 1)
@@ -65,12 +66,20 @@ def test_solve_pnp_exact_correspondences_with_30_percent_outliers():
     pts, pix = pts[inside], np.stack([u, v], 1)[inside]
     n_out = int(0.3 * len(pix))
     pix[:n_out] = rng.uniform([0, 0], [W, H], (n_out, 2))  # 30 % outliers: random pixels
-    res = solve_pnp(pts, pix, K, PnPConfig(reprojection_px=1.0))
+    res = solve_pnp(pts, pix, K, PnPConfig(reprojection_px=1.0, solver=solver))
     assert res.ok, res.failure
     assert np.linalg.norm(res.c2w_cv[:3, 3] - c2w[:3, 3]) < 1e-3
     assert rotation_angle_deg(res.c2w_cv[:3, :3], c2w[:3, :3]) < 1e-3
     assert res.num_correspondences == len(pix)
     assert res.inliers[n_out:].all()  # every true match is an inlier
+
+
+def test_ransac_iterations():
+    # log(1 - 0.99) / log(1 - 0.5^4) = 71.4; one sample when every correspondence is an inlier
+    assert ransac_iterations(0.5, 0.99, 4) == 72
+    assert ransac_iterations(0.3, 0.999, 4) == 850 and ransac_iterations(1.0, 0.999, 5) == 1
+    with pytest.raises(ValueError):
+        ransac_iterations(0.0, 0.99, 4)
 
 
 def _reference(kf) -> Reference:

@@ -10,8 +10,9 @@ along the OpenCV camera's z, one value per pixel, 0 (or non-finite) = invalid.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
-from typing import NamedTuple, Optional, Sequence
+from typing import Literal, NamedTuple, Optional, Sequence
 
 import cv2
 import numpy as np
@@ -40,6 +41,9 @@ class PnPConfig:
     reprojection_px: float = 3.0  # RANSAC inlier threshold, pixels
     iterations: int = 2000
     confidence: float = 0.9999
+    solver: Literal["epnp", "ap3p"] = "epnp"
+    """The model fitted to each RANSAC sample: EPnP (5 points) or AP3P (3 + 1 to disambiguate);
+    the pose is refined on all inliers by Levenberg-Marquardt either way."""
     min_correspondences: int = 12  # below this, do not even try RANSAC
     min_inliers: int = 12  # below this, the pose is not trusted
 
@@ -82,6 +86,19 @@ def lift_keypoints(pixels: np.ndarray, depth: np.ndarray, K: np.ndarray, c2w_cv:
     return points, valid
 
 
+SOLVER_FLAGS = {"epnp": cv2.SOLVEPNP_EPNP, "ap3p": cv2.SOLVEPNP_AP3P}
+SAMPLE_SIZE = {"epnp": 5, "ap3p": 4}  # points per RANSAC sample in OpenCV's solvePnPRansac
+
+
+def ransac_iterations(inlier_fraction: float, confidence: float, sample_size: int) -> int:
+    """Samples needed to draw at least one all-inlier sample with probability `confidence` when a
+    share `inlier_fraction` of the correspondences are inliers: log(1 - p) / log(1 - f^s)."""
+    if not (0 < inlier_fraction <= 1 and 0 < confidence < 1):
+        raise ValueError(f"need 0 < inlier_fraction <= 1 and 0 < confidence < 1, got {inlier_fraction}, {confidence}")
+    all_inliers = inlier_fraction**sample_size
+    return 1 if all_inliers >= 1 else math.ceil(math.log(1 - confidence) / math.log(1 - all_inliers))
+
+
 def _failure(reason: str, n: int, matches: list[int], corr: list[int]) -> PnPResult:
     return PnPResult(None, 0, n, matches, corr, np.zeros(n, bool), reason)
 
@@ -102,7 +119,7 @@ def solve_pnp(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, config: PnP
     try:
         ok, rvec, tvec, idx = cv2.solvePnPRansac(obj, img, Kd, None, iterationsCount=config.iterations,
                                                  reprojectionError=config.reprojection_px,
-                                                 confidence=config.confidence, flags=cv2.SOLVEPNP_EPNP)  # fmt: skip
+                                                 confidence=config.confidence, flags=SOLVER_FLAGS[config.solver])  # fmt: skip
     except cv2.error as e:
         return _failure(f"solvePnPRansac failed: {e.msg}", n, matches, corr)
     if not ok or idx is None:

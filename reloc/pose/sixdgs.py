@@ -35,7 +35,7 @@ import torch
 from torch import Tensor, nn
 
 from reloc.pose.backbone import PatchFeatures
-from reloc.pose.pnp import PnPConfig, solve_pnp
+from reloc.pose.pnp import SAMPLE_SIZE, PnPConfig, ransac_iterations, solve_pnp
 from reloc.pose.rays import RayConfig, RaySet
 from reloc.pose.solvers import (
     DegenerateLinesError,
@@ -47,6 +47,7 @@ from reloc.pose.solvers import (
 )
 
 Mode = Literal["paper", "improved"]
+PNP_CONFIDENCE = 0.999  # improved: RANSAC confidence of the PnP step
 
 
 @dataclass(frozen=True)
@@ -295,9 +296,13 @@ def estimate_pose(model: SixDGS, patches: PatchFeatures, K: Tensor, mode: Mode =
             Kh = torch.as_tensor(K).double().cpu()  # on the host, with the solvers
             # PnP on the correspondences, accepted when it agrees with the line centre; tried first
             # because when it is accepted the lines' rotation is not needed.
+            # A pose with fewer inliers than pnp_min_inlier_fraction is rejected anyway, so RANSAC
+            # draws only the samples that finding one at that fraction needs (AP3P: 4 points each).
             pnp = solve_pnp(means[: cfg.pnp_top_k].numpy(), pix[: cfg.pnp_top_k].numpy(), Kh.numpy(),
                             PnPConfig(reprojection_px=cfg.pnp_threshold_patches * patch_px,
-                                      min_inliers=cfg.pnp_min_inliers))  # fmt: skip
+                                      min_inliers=cfg.pnp_min_inliers, solver="ap3p", confidence=PNP_CONFIDENCE,
+                                      iterations=ransac_iterations(cfg.pnp_min_inlier_fraction, PNP_CONFIDENCE,
+                                                                   SAMPLE_SIZE["ap3p"])))  # fmt: skip
             frac = pnp.num_inliers / max(1, pnp.num_correspondences)
             shift = float(np.linalg.norm(pnp.c2w_cv[:3, 3] - centre.numpy())) if pnp.ok else float("inf")
             details.update(pnp_inliers=pnp.num_inliers, pnp_correspondences=pnp.num_correspondences, pnp_shift_m=shift)
