@@ -11,7 +11,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-from reloc.cli.demo import pick_submaps, write_eval_queries
+import pytest
+
+from reloc.cli.demo import StageError, pick_submaps, write_eval_queries
 
 BIN = Path(sys.executable).parent
 ENV = dict(os.environ, TORCH_COMPILE_DISABLE="1", COLUMNS="200")
@@ -27,6 +29,8 @@ def test_pick_submaps_and_eval_subset(tmp_path):
     assert write_eval_queries(queries, ["s2"], tmp_path / "subset.json") == 2
     subset = json.loads((tmp_path / "subset.json").read_text())
     assert [q["name"] for q in subset["queries"]] == ["b", "c"] and subset["frame"] == "world"
+    with pytest.raises(StageError, match="no query lists any of"):
+        write_eval_queries(queries, ["s3"], tmp_path / "none.json")
 
 
 def test_demo_end_to_end(tiny_world, tmp_path):

@@ -99,6 +99,9 @@ def write_eval_queries(queries_file: Path, submaps: list[str], out: Path) -> int
     """Write the queries relevant to any of `submaps` to `out` (same format); returns their count."""
     meta = json.loads(queries_file.read_text())
     keep = [q for q in meta["queries"] if set(q.get("relevant_submaps", [])) & set(submaps)]
+    if not keep:
+        raise StageError(f"{queries_file}: no query lists any of {submaps} in its relevant_submaps, so none can be "
+                         "localized against them; choose other --submaps")  # fmt: skip
     out.write_text(json.dumps({**meta, "queries": keep, "demo_subset": f"queries relevant to {submaps}"}, indent=1))
     return len(keep)
 
