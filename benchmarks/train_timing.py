@@ -239,8 +239,8 @@ def main() -> None:
     for r in rows:
         mem = f"{r['peak_gpu_mem_gib']:.2f}" if r["peak_gpu_mem_gib"] is not None else "-"
         quality = [f"{r['chamfer']:.3f}", f"{r['psnr']:.2f}", f"{r['ssim']:.3f}"] if "chamfer" in r else ["-"] * 3
-        table.add_row(r["method"], f"{r['wall_s']:.1f}", "-" if r["ms_per_iter_median"] is None else f"{r['ms_per_iter_median']:.2f}", mem, f"{r['gaussians']:,}",
-                      *quality)  # fmt: skip
+        ms = "-" if r["ms_per_iter_median"] is None else f"{r['ms_per_iter_median']:.2f}"
+        table.add_row(r["method"], f"{r['wall_s']:.1f}", ms, mem, f"{r['gaussians']:,}", *quality)
     Console(width=160).print(table)
 
 

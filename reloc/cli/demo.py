@@ -32,9 +32,9 @@ from rich.table import Table
 from regsplatfacto.data.submap import SubmapFormatError
 from reloc.mapdata import load_map
 
-# A CPU-sized ns-train schedule: full resolution from the start, refinement, SH growth and the
-# Chamfer ramp compressed to `steps` (the paper's 2k→8k ramp over 20k steps, scaled).
 def train_args(steps: int) -> list[str]:
+    """A CPU-sized ns-train schedule: full resolution from the start; refinement, SH growth and the
+    Chamfer ramp compressed to `steps` (the paper's 2k→8k ramp over 20k steps, scaled)."""
     return ["--vis", "tensorboard", "--max-num-iterations", str(steps), "--steps-per-eval-image", "0",
             "--steps-per-eval-all-images", "0", "--steps-per-eval-batch", "0",
             "--pipeline.model.num-downscales", "0", "--pipeline.model.warmup-length", str(steps // 5),

@@ -1,6 +1,6 @@
 """Rover paths over the terrain: the forward-driving mapping pass, revisit passes for the queries
-(reverse heading, crossings, a parallel hard-negative pass, a same-heading repeat), terrain-following attitude, keyframe
-selection, and camera/LiDAR poses.
+(reverse heading, crossings, a parallel hard-negative pass, a same-heading repeat),
+terrain-following attitude, keyframe selection, and camera/LiDAR poses.
 
 Frames: world x east, y north, z up. The rover body is z-up with x forward and y left; cameras
 and the LiDAR are returned as sensor-to-world transforms in OpenCV axes.
