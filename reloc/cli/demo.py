@@ -45,7 +45,9 @@ def train_args(steps: int) -> list[str]:
 
 
 def sixdgs_args(steps: int) -> list[str]:
-    """CPU-sized 6DGS modules (the defaults are the paper's, sized for a GPU)."""
+    """CPU-sized 6DGS modules (the defaults are the paper's, sized for a GPU). 20 Ellicell cells
+    instead of the paper's 50 keep the demo's evaluation at ~2.7 min instead of ~5.7 min
+    (docs/benchmarks.md compares the two)."""
     return ["--eval.sixdgs.width", "128", "--eval.sixdgs.rays.cells", "20", "--eval.sixdgs.rays.max-gaussians", "800",
             "--eval.sixdgs.short-side", "192", "--eval.sixdgs-train.steps", str(steps), "--eval.sixdgs-train.batch", "4"]  # fmt: skip
 
