@@ -17,6 +17,7 @@ from reloc.checkpoints import load_pipeline
 from reloc.eval.recon import reconstruction_metrics
 from reloc.eval.table_i import table_i_rows
 
+
 @dataclass
 class ReconCommand:
     checkpoints: list[Path]

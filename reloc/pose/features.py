@@ -121,7 +121,7 @@ class LightGlueMatcher:
     to 1024: slower, and on 160x120 renders upsampled that far LightGlue finds a tenth of the
     matches); keypoints are returned in the original image's pixels. `detection_threshold` 0.05
     (the package's ALIKED default is 0.2) keeps more keypoints on low-texture terrain
-    (benchmarks/pnp_matchers.py: median PnP error 0.023 m against 0.027 m on S3LI-like 688x512
+    (benchmarks/pnp_matchers.py: median PnP error 0.013 m against 0.027 m on S3LI-like 688x512
     keyframes; None keeps the package's default).
     """
 
