@@ -1,5 +1,6 @@
 """Parity of the pure-PyTorch rasterizer with gsplat's CUDA kernels on identical scenes: colours,
-alphas, expected depth and the gradients of every input (needs a CUDA GPU and gsplat 1.4.0).
+alphas, expected depth and the gradients of every input (needs a CUDA GPU and gsplat 1.4.0); and,
+on gsplat, the separate depth pass (`render_expected_depth`) against the one-pass RGB+ED render.
 
     python -m benchmarks.raster_gpu_parity [--json parity.json]
 
@@ -20,7 +21,7 @@ from rich.console import Console
 from rich.table import Table
 
 from benchmarks.scenes import random_scene
-from regsplatfacto.raster import rasterization
+from regsplatfacto.raster import rasterization, render_expected_depth
 from regsplatfacto.raster.composite import ALPHA_MAX, _enumerate_pairs
 from regsplatfacto.raster.projection import project_gaussians
 
@@ -34,14 +35,45 @@ CASES = [  # (gaussians, width, height, footprint std-dev range in px, rasterize
 INPUTS = ("means", "quats", "scales", "opacities", "colors")
 
 
-def _render(scene, params, backend, mode, absgrad=True):
+def _render(scene, params, backend, mode, absgrad=True, render_mode="RGB+ED"):
     out, alpha, meta = rasterization(
         params["means"], params["quats"], params["scales"], params["opacities"], params["colors"],
         scene["viewmats"], scene["Ks"], scene["width"], scene["height"], sh_degree=scene["sh_degree"],
-        render_mode="RGB+ED", packed=False, absgrad=absgrad, rasterize_mode=mode, backend=backend,
+        render_mode=render_mode, packed=False, absgrad=absgrad, rasterize_mode=mode, backend=backend,
     )  # fmt: skip
     meta["means2d"].retain_grad()
     return out, alpha, meta
+
+
+def _depth_pass(scene, mode, weights, backend="gsplat") -> dict:
+    """gsplat's one-pass RGB+ED render against RGB + `render_expected_depth` on the same backend:
+    depth, the total gradient of every input, and the colour pass's share of the `means2d`
+    gradient (the densification statistic) against a colour-only render."""
+    grads, depth = {}, {}
+    for name in ("one pass", "two passes", "colour only"):
+        params = {k: scene[k].clone().requires_grad_(True) for k in INPUTS}
+        out, alpha, meta = _render(scene, params, backend, mode, absgrad=False,
+                                   render_mode="RGB+ED" if name == "one pass" else "RGB")  # fmt: skip
+        loss = (out[..., :3] * weights[..., :3]).sum()
+        if name == "one pass":
+            depth[name] = out[..., 3:]
+        elif name == "two passes":
+            depth[name], _, means2d_depth = render_expected_depth(meta, backend=backend)
+        if name != "colour only":
+            loss = loss + (depth[name] * weights[..., 3:4]).sum()
+        loss.backward()
+        grads[name] = {k: params[k].grad for k in INPUTS}
+        grads[name]["colour means2d"] = meta["means2d"].grad - (means2d_depth.grad if name == "two passes" else 0)
+    covered = alpha[0, ..., 0] > 0.01
+
+    def rel(a, b):
+        return float((a - b).norm() / b.norm().clamp_min(1e-30))
+
+    return {
+        "depth_max_abs": float((depth["two passes"] - depth["one pass"]).abs()[0, ..., 0][covered].max()),
+        "grad_rel": {k: rel(grads["two passes"][k], grads["one pass"][k]) for k in INPUTS},
+        "colour_means2d_rel": rel(grads["two passes"]["colour means2d"], grads["colour only"]["colour means2d"]),
+    }
 
 
 def _project(scene, mode):
@@ -141,6 +173,7 @@ def run_case(n, width, height, footprint, mode, device="cuda") -> dict:
         "gsplat_fwd_bwd_ms": results["gsplat_ms"], "torch_fwd_bwd_ms": results["torch_ms"],
         "grad_rel": {},
         "outliers": _explain_outliers(scene, mode, og, ot, ag, at),
+        "depth_pass": _depth_pass(scene, mode, weights),
     }  # fmt: skip
     for k in grads["gsplat"]:
         g, t = grads["gsplat"][k], grads["torch"][k]
@@ -159,10 +192,11 @@ def main() -> None:
     rows = [run_case(*case) for case in CASES]
     table = Table(title=f"torch rasterizer vs gsplat {gsplat.__version__} CUDA on {torch.cuda.get_device_name()}")
     for col in ("case", "clamped px", "rgb mean|max (unclamped)", "alpha max", "ED mean|max (unclamped)",
-                "grad rel (means quats scales opac sh means2d absgrad)", "ms gsplat|torch"):  # fmt: skip
+                "grad rel (means quats scales opac sh means2d absgrad)", "ms gsplat|torch",
+                "gsplat depth pass: ED max | grad rel max | colour means2d rel"):  # fmt: skip
         table.add_column(col)
     for r in rows:
-        g = r["grad_rel"]
+        g, d = r["grad_rel"], r["depth_pass"]
         table.add_row(
             f"{r['gaussians']:,} {r['width']}x{r['height']} {r['footprint_px']} {r['mode']}",
             f"{100 * r['clamped_pixel_fraction']:.1f}%",
@@ -171,6 +205,7 @@ def main() -> None:
             f"{r['depth_mean_abs']:.1e} | {r['depth_max_abs']:.1e} ({r['depth_max_abs_unclamped']:.1e})",
             " ".join(f"{g[k]:.1e}" for k in ("means", "quats", "scales", "opacities", "colors", "means2d", "absgrad")),
             f"{r['gsplat_fwd_bwd_ms']:.2f} | {r['torch_fwd_bwd_ms']:.2f}",
+            f"{d['depth_max_abs']:.1e} | {max(d['grad_rel'].values()):.1e} | {d['colour_means2d_rel']:.1e}",
         )
     Console(width=200).print(table)
     if args.json:

@@ -6,7 +6,8 @@ the step then costs host time plus GPU time instead of about the larger of the t
 computes the same numbers as the original with fixed shapes:
 
 - `SyncFreeDefaultStrategy`: gsplat 1.4's `DefaultStrategy._update_state` selects the visible
-  Gaussians with `torch.where`; here the same sums are masked.
+  Gaussians with `torch.where`; here the same sums are masked. When depth was rendered in a pass
+  of its own (`raster.render_expected_depth`), that pass's gradient is taken out of the statistic.
 - `PSNR`: torchmetrics' `PeakSignalNoiseRatio` (as splatfacto calls it in `get_metrics_dict`)
   syncs its state at every call; here it is one tensor expression.
 """
@@ -24,16 +25,27 @@ from gsplat.strategy import DefaultStrategy
 class SyncFreeDefaultStrategy(DefaultStrategy):
     """`DefaultStrategy` whose running statistics (screen-space gradient norm, view count and the
     largest normalised 2D radius of every Gaussian) are masked sums rather than index_add over the
-    visible set. Packed rasterization keeps gsplat's own update."""
+    visible set. Packed rasterization keeps gsplat's own update.
+
+    If `info` holds `depth_pass_key` (the `means2d_depth` of `raster.render_expected_depth`), the
+    statistic takes that pass's retained gradient out of `means2d.grad`, so it measures the colour
+    pass alone; `absgrad` needs no correction (the depth pass does not write `means2d.absgrad`)."""
+
+    depth_pass_key: str = "means2d_depth"
 
     @classmethod
     def from_strategy(cls, strategy: DefaultStrategy) -> "SyncFreeDefaultStrategy":
         return cls(**{f.name: getattr(strategy, f.name) for f in fields(DefaultStrategy)})
 
     def _update_state(self, params, state: Dict[str, Any], info: Dict[str, Any], packed: bool = False):
+        depth_pass = info.get(self.depth_pass_key)
         if packed:
+            if depth_pass is not None:
+                raise NotImplementedError("a separate depth pass needs packed=False rasterization")
             return super()._update_state(params, state, info, packed=packed)
         grad = info[self.key_for_gradient].absgrad if self.absgrad else info[self.key_for_gradient].grad  # [C, N, 2]
+        if not self.absgrad and depth_pass is not None and depth_pass.grad is not None:
+            grad = grad - depth_pass.grad  # the colour pass's share (gradients of the two passes add up)
         radii = info["radii"]  # [C, N]
         if radii.dim() != 2:
             raise ValueError(f"expected radii [C, N] (gsplat 1.4), got {tuple(radii.shape)}")

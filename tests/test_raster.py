@@ -11,9 +11,10 @@ import torch
 from gsplat.cuda._torch_impl import _eval_sh_bases_fast
 from gsplat.strategy import DefaultStrategy
 
-from regsplatfacto.raster import rasterization, rasterization_torch
+from regsplatfacto.raster import rasterization, rasterization_torch, render_expected_depth
 from regsplatfacto.raster.projection import project_gaussians
 from regsplatfacto.raster.sh import sh_bases
+from regsplatfacto.sync_free import SyncFreeDefaultStrategy
 from tests.raster_oracle import gsplat_projection, naive_render
 
 
@@ -221,3 +222,60 @@ def test_dispatch_never_touches_gsplat_cuda_on_cpu():
     with pytest.raises(ValueError, match="needs CUDA tensors"):
         rasterization(means, quats, scales, opac, colors, viewmats, Ks, 33, 25, backend="gsplat")
     assert "gsplat.cuda._backend" not in sys.modules, "a gsplat CUDA function was called on the CPU path"
+
+
+@pytest.mark.parametrize("packed", [False, True])
+def test_separate_depth_pass_renders_expected_depth(packed):
+    """`render_expected_depth` on an RGB call's meta gives render mode "ED"'s depth and alpha."""
+    means, quats, scales, opac, colors = _random_scene(80)
+    viewmats, Ks = _camera()
+    ed, ed_alpha, _ = rasterization_torch(means, quats, scales, opac, colors, viewmats, Ks, 33, 25, packed=packed,
+                                          render_mode="ED")  # fmt: skip
+    _, alpha, meta = rasterization_torch(means, quats, scales, opac, colors, viewmats, Ks, 33, 25, packed=packed)
+    depth, depth_alpha, _ = render_expected_depth(meta)
+    torch.testing.assert_close(depth, ed)
+    torch.testing.assert_close(depth_alpha, alpha)
+    torch.testing.assert_close(depth_alpha, ed_alpha)
+    assert (alpha > 0.5).float().mean() > 0.2, "the scene should cover part of the image"
+
+
+def test_depth_pass_keeps_gradients_and_leaves_densification_to_colour():
+    """With depth in its own pass, every parameter gets the same total gradient as the one-pass
+    RGB+ED render, while the densification statistic equals that of the colour loss alone."""
+    viewmats, Ks = _camera()
+    target_rgb, target_depth = torch.rand(1, 25, 33, 3), 2.0 + 2.0 * torch.rand(1, 25, 33, 1)
+
+    def leaves():
+        return [t.clone().requires_grad_() for t in _random_scene(80)]
+
+    def photometric(rgb):
+        return (rgb - target_rgb).abs().mean()
+
+    def geometric(depth, alpha):
+        return 3.0 * ((depth - target_depth).abs() * (alpha > 0.5)).mean()
+
+    def statistic(info):
+        strategy = SyncFreeDefaultStrategy.from_strategy(DefaultStrategy(absgrad=False))
+        state = strategy.initialize_state()
+        strategy._update_state({"means": torch.zeros(80, 3)}, state, info, packed=False)
+        return state["grad2d"]
+
+    runs = {}
+    for name in ("one pass", "two passes", "colour only"):
+        params = leaves()
+        mode = "RGB+ED" if name == "one pass" else "RGB"
+        out, alpha, info = rasterization_torch(*params, viewmats, Ks, 33, 25, packed=False, render_mode=mode)
+        info["means2d"].retain_grad()
+        loss = photometric(out[..., :3])
+        if name == "one pass":
+            loss = loss + geometric(out[..., 3:], alpha)
+        elif name == "two passes":
+            depth, depth_alpha, info["means2d_depth"] = render_expected_depth(info)
+            loss = loss + geometric(depth, depth_alpha)
+        loss.backward()
+        runs[name] = ([p.grad for p in params], statistic(info))
+    for one, two in zip(runs["one pass"][0], runs["two passes"][0]):
+        torch.testing.assert_close(one, two, atol=1e-6, rtol=1e-4)
+    torch.testing.assert_close(runs["two passes"][1], runs["colour only"][1], atol=1e-7, rtol=1e-4)
+    # The geometric loss does move the statistic when it shares the pass.
+    assert not torch.allclose(runs["one pass"][1], runs["colour only"][1], rtol=0.05)

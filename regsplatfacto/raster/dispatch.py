@@ -1,12 +1,18 @@
 """One entry point for rendering Gaussians: gsplat's CUDA kernels for CUDA tensors, the pure-PyTorch
-reference everywhere else. Training, evaluation, pose estimation and reports all render through here."""
+reference everywhere else. Training, evaluation, pose estimation and reports all render through here.
+
+`rasterization` renders colours (and depth); `render_expected_depth` renders the depth of an
+earlier `rasterization` call's projection in a pass of its own, so that the gradients of the losses
+on depth can be told apart from those on colour (regsplatfacto's densification statistic)."""
 
 from __future__ import annotations
 
 from typing import Dict, Literal, Optional, Tuple
 
+import torch
 from torch import Tensor
 
+from .composite import composite
 from .reference import RenderMode, rasterization_torch
 
 Backend = Literal["auto", "gsplat", "torch"]
@@ -71,3 +77,44 @@ def rasterization(
 
         return gsplat.rasterization(means, quats, scales, opacities, colors, viewmats, Ks, width, height, **kwargs)
     return rasterization_torch(means, quats, scales, opacities, colors, viewmats, Ks, width, height, **kwargs)
+
+
+def render_expected_depth(meta: Dict, backend: Backend = "auto") -> Tuple[Tensor, Tensor, Tensor]:
+    """Expected depth of the Gaussians a `rasterization` call projected, composited in a pass of its own.
+
+    Args:
+        meta: the `meta` of a `rasterization` call (either backend, packed or not); its projection
+            (`means2d`, `conics`, `opacities`, `depths`, `radii`) is reused, not recomputed.
+        backend: as for `rasterization`; it must resolve to the backend that produced `meta`.
+
+    Returns:
+        `(depth [C, H, W, 1], alpha [C, H, W, 1], means2d_depth)`: camera z averaged by the
+        compositing weights (`sum w z / sum w`, as render mode "ED"), the pass's opacity, and the
+        view of `meta["means2d"]` the pass read, with its gradient retained. Its `.grad` after
+        the backward is the share of `meta["means2d"].grad` that came through this pass.
+    """
+    means2d = meta["means2d"].view_as(meta["means2d"])
+    if means2d.requires_grad:
+        means2d.retain_grad()
+    depths, width, height = meta["depths"][..., None], meta["width"], meta["height"]
+    if resolve_backend(backend, means2d.is_cuda) == "gsplat":
+        if "flatten_ids" not in meta:
+            raise ValueError("meta comes from the torch rasterizer; render its depth with backend='torch'")
+        from gsplat.cuda._wrapper import rasterize_to_pixels
+
+        render, alpha = rasterize_to_pixels(
+            means2d, meta["conics"], depths, meta["opacities"], width, height, meta["tile_size"],
+            meta["isect_offsets"], meta["flatten_ids"], packed=meta["camera_ids"] is not None,
+        )  # fmt: skip
+    else:
+        if "flatten_ids" in meta:
+            raise ValueError("meta comes from gsplat; render its depth with backend='gsplat' or 'auto'")
+        c = meta["n_cameras"]
+        camera = meta["camera_ids"]
+        if camera is None:  # unpacked [C, N]
+            camera = torch.arange(c, device=means2d.device).repeat_interleave(means2d.shape[1])
+        render, alpha = composite(
+            means2d, meta["conics"], meta["opacities"], depths, meta["radii"], meta["depths"], camera,
+            width, height, c, tile_size=meta["tile_size"],
+        )  # fmt: skip
+    return render / alpha.clamp(min=1e-10), alpha, means2d
