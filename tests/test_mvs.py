@@ -1,5 +1,5 @@
-"""MVS priors (reloc.mvs): view selection, plane sweep, SGM, consistency filter, normals, bounds,
-and `reloc-mvs` end to end, against analytic scenes and the synthetic world's exact depth."""
+"""MVS priors (reloc.mvs): view selection, plane sweep, SGM, consistency filter, hole filling,
+normals, bounds, and `reloc-mvs` end to end, against analytic scenes and the synthetic world's exact depth."""
 
 from __future__ import annotations
 
@@ -17,6 +17,7 @@ from reloc.eval.depth import DepthErrors
 from reloc.mvs.backend import SceneBounds, View
 from reloc.mvs.bounds import bounds_from_lidar
 from reloc.mvs.consistency import ConsistencyConfig, filter_depths
+from reloc.mvs.fill import FillConfig, fill_holes
 from reloc.mvs.planesweep import PlaneSweepBackend, PlaneSweepConfig, sgm_aggregate
 from reloc.mvs.priors import normals_of
 from reloc.mvs.views import NotEnoughSourceViews, ViewSelectionConfig, select_sources
@@ -149,6 +150,51 @@ def test_consistency_filter_removes_planted_wrong_depths():
     seen = (out[2] > 0) | wrong  # the rest stays, but for pixels that no neighbour sees
     assert (out[2][~wrong] > 0).mean() > 0.85 and seen.mean() > 0.85
     assert np.allclose(out[2][out[2] > 0], depths[2][out[2] > 0])
+
+
+def _slanted_plane_depth() -> np.ndarray:
+    normal = np.array([0.2, -0.6, -1.0])
+    return render_plane(_rig(n=1)[0], np.array([0.0, 0.0, 5.0]), normal / np.linalg.norm(normal), _texture(), 40.0)[1]
+
+
+def test_fill_restores_holes_in_a_plane_exactly():
+    """A slanted plane is affine in inverse depth: its holes (scattered pixels and a block) come
+    back at the exact depth."""
+    exact = _slanted_plane_depth()
+    holes = np.random.default_rng(0).random((H, W)) < 0.3
+    holes[30:36, 40:48] = True
+    filled = fill_holes(np.where(holes, 0.0, exact), FillConfig(passes=1, min_quadrants=4))
+    assert (filled[holes] > 0).mean() > 0.95
+    done = holes & (filled > 0)
+    np.testing.assert_allclose(filled[done], exact[done], rtol=1e-4)
+
+
+def test_fill_keeps_off_depth_edges_and_bounds_its_reach():
+    """Two planes 40 % apart in depth: no filled pixel mixes them. Past the data's edge a pass
+    reaches at most the window's half-size, where 3 of its quarters hold data, and not at all
+    with 4 required."""
+    exact = _slanted_plane_depth()
+    two = np.where(np.arange(W)[None, :] < W // 2, exact, 1.4 * exact)
+    holes = np.random.default_rng(1).random((H, W)) < 0.3
+    holes[:, W // 2 - 4 : W // 2 + 4] = True
+    filled = fill_holes(np.where(holes, 0.0, two))
+    done = holes & (filled > 0)
+    assert done.sum() > 0.5 * holes.sum()
+    np.testing.assert_allclose(filled[done], two[done], rtol=1e-3)
+
+    # An L-shaped data region: its inner corner has data in 3 of a window's 4 quarters.
+    rows, cols = np.mgrid[0:H, 0:W]
+    data = (rows < 30) | ((rows < 40) & (cols < 40))
+    radius = round(FillConfig().radius * min(H, W))
+    three = fill_holes(np.where(data, exact, 0.0), FillConfig(passes=1))
+    new = (three > 0) & ~data
+    assert new[30:40, 40:].any()
+    np.testing.assert_allclose(three[new], exact[new], rtol=1e-4)
+    near = np.zeros_like(data)  # within the window's half-size of the data
+    for y, x in zip(*np.nonzero(data)):
+        near[max(0, y - radius) : y + radius + 1, max(0, x - radius) : x + radius + 1] = True
+    assert not (new & ~near).any()
+    assert (fill_holes(np.where(data, exact, 0.0), FillConfig(passes=1, min_quadrants=4))[~data] == 0).all()
 
 
 def test_normals_of_a_plane():

@@ -1,6 +1,7 @@
 """`reloc-mvs --map DIR --backend {planesweep,mvsanywhere}`: MVS depth, normal and validity priors
 for every keyframe of every submap, linked in each transforms.json for the `metric-submap`
-dataparser. Raw depths are cached per backend; a rerun skips them unless `--overwrite`.
+dataparser; the filtered depth's holes are filled by local planes (`--no-fill` keeps them). Raw
+depths are cached per backend; a rerun skips them unless `--overwrite`.
 On synthetic worlds the accuracy against ground truth is printed and saved in `mvs/mvs.json`."""
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from regsplatfacto.data.submap import TRANSFORMS, SubmapFormatError
 from reloc.eval.depth import DepthErrors
 from reloc.mapdata import load_map
 from reloc.mvs.consistency import ConsistencyConfig
+from reloc.mvs.fill import FillConfig
 from reloc.mvs.pipeline import MVSPipelineConfig, run_submap
 from reloc.mvs.planesweep import PlaneSweepBackend, PlaneSweepConfig
 from reloc.mvs.views import NotEnoughSourceViews, ViewSelectionConfig
@@ -37,8 +39,12 @@ class MVSCommand:
     """Recompute raw depths already cached for this backend."""
     consistency: bool = True
     """Apply the multi-view geometric-consistency filter."""
+    fill: bool = True
+    """Fill holes of the filtered depth by local plane fits (reloc/mvs/fill.py)."""
     views: ViewSelectionConfig = field(default_factory=ViewSelectionConfig)
     filter: ConsistencyConfig = field(default_factory=ConsistencyConfig)
+    planes: FillConfig = field(default_factory=FillConfig)
+    """Settings of the hole filling."""
     planesweep: PlaneSweepConfig = field(default_factory=PlaneSweepConfig)
     mvsa_checkpoint: Optional[Path] = None
     """MVSAnywhere checkpoint (mvsanywhere_hero.ckpt); default $RELOC_MVSA_CHECKPOINT."""
@@ -78,7 +84,8 @@ def main() -> None:
     try:
         dirs = _submap_dirs(cmd)
         backend = _backend(cmd)
-        config = MVSPipelineConfig(cmd.views, cmd.filter if cmd.consistency else None, cmd.overwrite)
+        config = MVSPipelineConfig(cmd.views, cmd.filter if cmd.consistency else None, cmd.planes if cmd.fill else None,
+                                   cmd.overwrite)  # fmt: skip
         frames = sum(len(json.loads((d / TRANSFORMS).read_text()).get("frames", [])) for d in dirs)
         summaries = []
         columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),

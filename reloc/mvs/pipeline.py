@@ -1,6 +1,6 @@
 """MVS priors for one submap, end to end: source views from the poses, scene bounds from the
-LiDAR, raw depth per keyframe from a backend, the multi-view consistency filter, normals, and the
-priors written and linked in transforms.json (`reloc.mvs.priors`).
+LiDAR, raw depth per keyframe from a backend, the multi-view consistency filter, hole filling by
+local planes, normals, and the priors written and linked in transforms.json (`reloc.mvs.priors`).
 
 Files (under the submap):
 - `mvs/raw/<backend>/<kf>.npy`: the backend's unfiltered depth (the cache a rerun skips);
@@ -27,6 +27,7 @@ from reloc.eval.depth import DepthErrors
 from reloc.mvs.backend import MVSBackend, View
 from reloc.mvs.bounds import bounds_from_lidar
 from reloc.mvs.consistency import ConsistencyConfig, filter_depths
+from reloc.mvs.fill import FillConfig, fill_holes
 from reloc.mvs.priors import normals_of, write_priors
 from reloc.mvs.views import ViewSelectionConfig, select_sources
 
@@ -36,6 +37,8 @@ class MVSPipelineConfig:
     views: ViewSelectionConfig = field(default_factory=ViewSelectionConfig)
     consistency: Optional[ConsistencyConfig] = field(default_factory=ConsistencyConfig)
     """None: keep the backend's depth unfiltered."""
+    fill: Optional[FillConfig] = field(default_factory=FillConfig)
+    """Hole filling by local planes after the filter (`reloc.mvs.fill`); None: no filling."""
     overwrite: bool = False
     """Recompute raw depths already cached for this backend."""
 
@@ -82,6 +85,8 @@ def run_submap(root: Path, backend: MVSBackend, config: MVSPipelineConfig = MVSP
 
     Ks = [kf.intrinsics.K() for kf in kfs]
     final = filter_depths(raw, Ks, list(c2w), sources, config.consistency) if config.consistency else raw
+    if config.fill is not None:
+        final = [fill_holes(d, config.fill) for d in final]
     priors = {kf.name: (d, normals_of(d, K)) for kf, d, K in zip(kfs, final, Ks)}
     write_priors(root, priors)
 
@@ -104,6 +109,7 @@ def run_submap(root: Path, backend: MVSBackend, config: MVSPipelineConfig = MVSP
         "valid": float(np.mean([f["valid"] for f in frames.values()])),
         "settings": {"views": dataclasses.asdict(config.views),
                      "consistency": dataclasses.asdict(config.consistency) if config.consistency else None,
+                     "fill": dataclasses.asdict(config.fill) if config.fill else None,
                      "backend": dataclasses.asdict(backend.config) if dataclasses.is_dataclass(getattr(backend, "config", None)) else None},
     }  # fmt: skip
     if errors.gt_pixels:
