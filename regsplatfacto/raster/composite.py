@@ -14,7 +14,7 @@ camera it is seen in; pixels are flat indices into the C*H*W output.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import torch
 from torch import Tensor
@@ -24,7 +24,7 @@ ALPHA_MAX = 0.999
 TRANSMITTANCE_MIN = 1e-4
 
 
-class _Pairs(NamedTuple):
+class Pairs(NamedTuple):
     """Composited (Gaussian, pixel) pairs, sorted by pixel and, within a pixel, by depth."""
 
     gid: Tensor  # [M] int64 flat Gaussian index
@@ -80,7 +80,8 @@ def _enumerate_pairs(
     width: int,
     height: int,
     tile_size: int,
-) -> _Pairs:
+) -> Pairs:
+    """The pairs of flat entries (`means2d [G, 2]`, ... as `_Composite` flattens them); no grad."""
     dtype = means2d.dtype
     visible, reach, lo, hi = _footprints(means2d, conics, opacities, radii, width, height, tile_size)
     # Depth order within a camera (stable: ties keep the Gaussian order, as gsplat's radix sort).
@@ -149,10 +150,10 @@ def _enumerate_pairs(
     seg_last = ends.nonzero().squeeze(1)
     t_excl = torch.exp(incl - log_t).to(dtype)
     t_final = torch.exp(incl.index_select(0, seg_last)).to(dtype)
-    return _Pairs(gid, pix, seg, pix.index_select(0, seg_last), seg_last, alpha, gauss, t_excl, t_final)
+    return Pairs(gid, pix, seg, pix.index_select(0, seg_last), seg_last, alpha, gauss, t_excl, t_final)
 
 
-def _segment_sum(values: Tensor, pairs: _Pairs) -> Tensor:
+def _segment_sum(values: Tensor, pairs: Pairs) -> Tensor:
     """Sum `values [M, D]` over each pixel's pairs → `[S, D]`."""
     lengths = torch.diff(pairs.seg_last, prepend=pairs.seg_last.new_full((1,), -1))
     return torch.segment_reduce(values, "sum", lengths=lengths, axis=0)
@@ -160,13 +161,12 @@ def _segment_sum(values: Tensor, pairs: _Pairs) -> Tensor:
 
 class _Composite(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, means2d, conics, opacities, colors, radii, depths, camera, n_pixels_hw, absgrad):
+    def forward(ctx, means2d, conics, opacities, colors, pairs, n_pixels_hw, absgrad):
         width, height, tile_size, n_cameras = n_pixels_hw
         shape = means2d.shape[:-1]
         flat = lambda t, d=None: t.reshape(-1) if d is None else t.reshape(-1, d)  # noqa: E731
-        m2d, con, op, rad, dep = flat(means2d, 2), flat(conics, 3), flat(opacities), flat(radii), flat(depths)
+        m2d, con, op = flat(means2d, 2), flat(conics, 3), flat(opacities)
         col = flat(colors, colors.shape[-1])
-        pairs = _enumerate_pairs(m2d, con, op, dep, rad, camera, width, height, tile_size)
         n_pix = n_cameras * height * width
         weights = pairs.alpha * pairs.t_excl
         out = col.new_zeros(n_pix, col.shape[-1])
@@ -182,7 +182,7 @@ class _Composite(torch.autograd.Function):
     @staticmethod
     def backward(ctx, v_out, v_alphas):
         m2d, con, op, col, weights, *fields = ctx.saved_tensors
-        pairs = _Pairs(*fields)
+        pairs = Pairs(*fields)
         shape, width, height, absgrad = ctx.meta
         n, dtype = len(op), m2d.dtype
         if not pairs.gid.numel():
@@ -226,7 +226,7 @@ class _Composite(torch.autograd.Function):
             v_con.reshape(*shape, 3),
             v_op.reshape(shape),
             v_col.reshape(*shape, -1),
-            None, None, None, None, None,
+            None, None, None,
         )  # fmt: skip
 
 
@@ -243,7 +243,8 @@ def composite(
     n_cameras: int,
     tile_size: int = 16,
     absgrad: bool = False,
-) -> tuple[Tensor, Tensor]:
+    pairs: Optional[Pairs] = None,
+) -> tuple[Tensor, Tensor, Pairs]:
     """Front-to-back compositing of projected Gaussians, differentiable in all float inputs.
 
     Args:
@@ -255,10 +256,15 @@ def composite(
         depths: `[...]` camera-space z, the compositing order.
         camera: `[G]` int64 camera of each flattened entry.
         absgrad: if set, the backward stores `means2d.absgrad` (sum over pixels of |dL/d means2d|).
+        pairs: the pairs a call with the same means2d, conics, opacities, radii, depths and camera
+            returned (another set of colours over the same footprints); enumerated when None.
 
     Returns:
-        `(colors [C, H, W, D], alphas [C, H, W, 1])` with no background added.
+        `(colors [C, H, W, D], alphas [C, H, W, 1], pairs)` with no background added.
     """
-    return _Composite.apply(
-        means2d, conics, opacities, colors, radii, depths, camera, (width, height, tile_size, n_cameras), absgrad
-    )
+    if pairs is None:
+        with torch.no_grad():
+            pairs = _enumerate_pairs(means2d.reshape(-1, 2), conics.reshape(-1, 3), opacities.reshape(-1),
+                                     depths.reshape(-1), radii.reshape(-1), camera, width, height, tile_size)  # fmt: skip
+    render, alphas = _Composite.apply(means2d, conics, opacities, colors, pairs, (width, height, tile_size, n_cameras), absgrad)
+    return render, alphas, pairs

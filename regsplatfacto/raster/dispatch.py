@@ -84,7 +84,8 @@ def render_expected_depth(meta: Dict, backend: Backend = "auto") -> Tuple[Tensor
 
     Args:
         meta: the `meta` of a `rasterization` call (either backend, packed or not); its projection
-            (`means2d`, `conics`, `opacities`, `depths`, `radii`) is reused, not recomputed.
+            (`means2d`, `conics`, `opacities`, `depths`, `radii`) and tile lists (gsplat) or pairs
+            (torch) are reused, not recomputed.
         backend: as for `rasterization`; it must resolve to the backend that produced `meta`.
 
     Returns:
@@ -113,8 +114,8 @@ def render_expected_depth(meta: Dict, backend: Backend = "auto") -> Tuple[Tensor
         camera = meta["camera_ids"]
         if camera is None:  # unpacked [C, N]
             camera = torch.arange(c, device=means2d.device).repeat_interleave(means2d.shape[1])
-        render, alpha = composite(
+        render, alpha, _ = composite(
             means2d, meta["conics"], meta["opacities"], depths, meta["radii"], meta["depths"], camera,
-            width, height, c, tile_size=meta["tile_size"],
+            width, height, c, tile_size=meta["tile_size"], pairs=meta["pairs"],
         )  # fmt: skip
     return render / alpha.clamp(min=1e-10), alpha, means2d

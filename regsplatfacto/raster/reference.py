@@ -53,7 +53,9 @@ def rasterization_torch(
     `gsplat.strategy.DefaultStrategy` reads: `means2d` (`.grad`; `.absgrad` when `absgrad`),
     `radii` (`[C,N]` int32, or `[nnz]` packed), `gaussian_ids`/`camera_ids` (packed), `depths`,
     `conics`, `opacities`, `width`, `height`, `n_cameras`, `tile_size`, `tile_width`, `tile_height`.
-    gsplat's tile-intersection buffers (`isect_ids`, `flatten_ids`, ...) have no counterpart here.
+    gsplat's tile-intersection buffers (`isect_ids`, `flatten_ids`, ...) have no counterpart here;
+    `pairs` (the composited Gaussian-pixel pairs) is this rasterizer's own, reused by
+    `render_expected_depth`.
 
     `channel_chunk` has no effect (all channels are composited at once); `sparse_grad`,
     `distributed` and non-pinhole cameras are not supported and raise.
@@ -103,7 +105,7 @@ def rasterization_torch(
         conics, opac, feats = conics[camera_ids, gaussian_ids], opac[camera_ids, gaussian_ids], feats[camera_ids, gaussian_ids]
         camera = camera_ids
 
-    render, alphas = composite(
+    render, alphas, pairs = composite(
         means2d, conics, opac, feats, radii, depths, camera, width, height, c, tile_size=tile_size, absgrad=absgrad
     )
     if backgrounds is not None:
@@ -130,5 +132,6 @@ def rasterization_torch(
         "tile_width": -(-width // tile_size),
         "tile_height": -(-height // tile_size),
         "n_cameras": c,
+        "pairs": pairs,
     }
     return render, alphas, meta
