@@ -102,6 +102,46 @@ def test_mvs_variants_need_priors(tiny_world):
         config.pipeline.setup(device="cpu", test_mode="val")
 
 
+def test_photometric_densification_statistic_ignores_the_geometric_losses(tiny_world, tmp_path):
+    """`densify_gradient="photometric"` (in a real model step, Chamfer and MVS losses on): the
+    densification statistic equals the one from the photometric loss alone, while the geometric
+    losses still reach the Gaussians; "total" renders one pass and counts every loss."""
+    world = tmp_path / "world"
+    shutil.copytree(tiny_world, world)
+    write_exact_priors(world / "submap_001")
+    config = copy.deepcopy(VARIANTS["regsplatfacto"].config)
+    config.pipeline.datamanager.dataparser.data = world / "submap_001"
+    config.pipeline.model.chamfer_start, config.pipeline.model.chamfer_end = 0, 1
+    pipeline = config.pipeline.setup(device="cpu", test_mode="val")
+    model = pipeline.model.train()
+    model.step, model.optimizers = 10, {}  # as the trainer's step callback leaves them
+    camera, batch = pipeline.datamanager.next_train(0)
+
+    def step(mode: str, losses: str = "all"):
+        model.config.densify_gradient = mode
+        model.zero_grad(set_to_none=True)
+        torch.manual_seed(0)  # the Chamfer samples
+        out = model.get_outputs(camera.to(model.device))
+        loss = model.get_loss_dict(out, batch)
+        assert {"main_loss", "mvs_depth", "mvs_normal", "lidar_chamfer"} <= set(loss)
+        (loss["main_loss"] if losses == "photometric" else sum(loss.values())).backward()
+        strategy = model.strategy
+        state = strategy.initialize_state()
+        strategy._update_state(model.gauss_params, state, model.info, packed=False)
+        return state["grad2d"], model.means.grad.clone(), model.info
+
+    photo_stat, photo_means, info = step("photometric")
+    assert info["means2d_depth"].grad.abs().sum() > 0
+    alone_stat, alone_means, _ = step("photometric", losses="photometric")
+    total_stat, total_means, info = step("total")
+    assert "means2d_depth" not in info
+    torch.testing.assert_close(photo_stat, alone_stat, atol=1e-9, rtol=1e-4)
+    assert not torch.allclose(total_stat, alone_stat, rtol=0.05)
+    # The geometric losses move the means in both modes, by the same gradient.
+    assert not torch.allclose(photo_means, alone_means)
+    torch.testing.assert_close(photo_means, total_means, atol=1e-7, rtol=1e-3)
+
+
 def test_metric_frame_scale_and_backend(runs):
     config, pipeline, _ = load_pipeline(runs["regsplatfacto"])
     model = pipeline.model
