@@ -58,12 +58,13 @@ class RegSplatfactoModelConfig(SplatfactoModelConfig):
     """Rendered points and in-view LiDAR points sampled per step for the Chamfer terms."""
     min_accumulation: float = 0.5
     """Rendered pixels below this opacity take no part in the geometric losses."""
-    densify_gradient: Literal["photometric", "total"] = "photometric"
-    """Screen-space gradient that drives densification. "photometric": the colour pass's alone;
-    depth is rendered in a second pass over the same projection (`raster.render_expected_depth`),
-    so the geometric losses still move every Gaussian but do not multiply them (with "total" the
-    full method ends with 1.6x the Gaussians of the photometric variant on an H100). "total": one
-    RGB+ED pass, every loss feeds the statistic (the paper's reference code)."""
+    densify_gradient: Literal["total", "photometric"] = "total"
+    """Screen-space gradient that drives densification. "total": one RGB+ED pass, every loss feeds
+    the statistic (the paper's reference code). "photometric": the colour pass's alone; depth is
+    rendered in a second pass over the same projection (`raster.render_expected_depth`), so the
+    geometric losses still move every Gaussian but add none. Measured (docs/benchmarks.md): on the
+    CPU no faster and slightly worse at 300 steps; on an H200 the second pass's backward costs
+    ~5-7 ms per step more than it saves, so "total" stays the default."""
     rasterizer: Literal["auto", "gsplat", "torch"] = "auto"
     """auto: gsplat's CUDA kernels for CUDA tensors, the pure-PyTorch reference otherwise."""
     metric_scale: bool = True

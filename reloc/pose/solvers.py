@@ -225,11 +225,13 @@ def kabsch_rotation(src: Tensor, dst: Tensor, weights: Optional[Tensor] = None) 
 
 
 def angular_residuals(R: Tensor, src: Tensor, dst: Tensor) -> Tensor:
-    """Angles (radians) between `R src_i` and `dst_i`: `R [..., 3, 3]`, `src, dst [..., M, 3]` -> `[..., M]`."""
-    rs = torch.einsum("...ab,...mb->...ma", R, src)
-    rs = torch.nn.functional.normalize(rs, dim=-1)
+    """Angles (radians) between `R src_i` and `dst_i`: rotations `R [..., 3, 3]`, `src, dst [..., M, 3]`
+    -> `[..., M]`. The directions are normalised before the rotation, which keeps them unit: with
+    many hypotheses `R [H, 3, 3]` against one `src [1, M, 3]` that is M normalisations, not H x M."""
+    s = torch.nn.functional.normalize(src, dim=-1)
     t = torch.nn.functional.normalize(dst, dim=-1)
-    return torch.atan2(torch.cross(rs, t, dim=-1).norm(dim=-1), (rs * t).sum(-1))
+    rs = torch.einsum("...ab,...mb->...ma", R, s)
+    return torch.atan2(torch.linalg.vector_norm(torch.cross(rs, t, dim=-1), dim=-1), (rs * t).sum(-1))
 
 
 class RotationSolution(NamedTuple):
