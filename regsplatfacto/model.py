@@ -197,6 +197,8 @@ class RegSplatfactoModel(SplatfactoModel):
             depth, _, self.info["means2d_depth"] = render_expected_depth(self.info, backend=self.config.rasterizer)
         elif render_mode == "RGB+ED":
             depth = render[..., 3:4]
+        # The torch rasterizer's pairs serve only the depth pass; self.info lives until the next step.
+        self.info.pop("pairs", None)
         if self.training:
             self.strategy.step_pre_backward(self.gauss_params, self.optimizers, self.strategy_state, self.step, self.info)
             self._view = (K[0], viewmat[0], H, W)
