@@ -40,11 +40,16 @@ class FillConfig:
     """Fill passes; each fits its planes to the depths of the one before."""
 
 
-def _box_sums(values: np.ndarray, x0: np.ndarray, x1: np.ndarray, y0: np.ndarray, y1: np.ndarray) -> np.ndarray:
-    """Sums of `values [H, W, K]` over the boxes `[y0, y1) x [x0, x1)` (index arrays `[M]`) → `[M, K]`."""
+def _integral(values: np.ndarray) -> np.ndarray:
+    """Integral image `[H + 1, W + 1, K]` of `values [H, W, K]`."""
     h, w, k = values.shape
     integral = np.zeros((h + 1, w + 1, k))
     integral[1:, 1:] = values.cumsum(0).cumsum(1)
+    return integral
+
+
+def _box_sums(integral: np.ndarray, x0: np.ndarray, x1: np.ndarray, y0: np.ndarray, y1: np.ndarray) -> np.ndarray:
+    """Sums over the boxes `[y0, y1) x [x0, x1)` (index arrays `[M]`) from an `_integral` → `[M, K]`."""
     return integral[y1, x1] - integral[y0, x1] - integral[y1, x0] + integral[y0, x0]
 
 
@@ -81,12 +86,11 @@ def _fill_pass(depth: np.ndarray, r: int, config: FillConfig) -> np.ndarray:
     fields = np.stack([m, m * u, m * v, m * u * u, m * u * v, m * v * v, q, q * u, q * v, q * q], axis=-1)
     x0, x1 = np.clip(holes_x - r, 0, w), np.clip(holes_x + r + 1, 0, w)
     y0, y1 = np.clip(holes_y - r, 0, h), np.clip(holes_y + r + 1, 0, h)
-    s = _box_sums(fields, x0, x1, y0, y1)
-    n, su, sv, suu, suv, svv, sq, suq, svq, sqq = s.T
-    quarter = m[..., None]
-    xc, yc = holes_x, holes_y
-    quads = [_box_sums(quarter, a0, a1, b0, b1)[:, 0] for (a0, a1) in ((x0, xc + 1), (xc, x1))
-             for (b0, b1) in ((y0, yc + 1), (yc, y1))]  # fmt: skip
+    integral = _integral(fields)
+    n, su, sv, suu, suv, svv, sq, suq, svq, sqq = _box_sums(integral, x0, x1, y0, y1).T
+    count = integral[..., :1]  # the valid-pixel channel
+    quads = [_box_sums(count, a0, a1, b0, b1)[:, 0] for (a0, a1) in ((x0, holes_x + 1), (holes_x, x1))
+             for (b0, b1) in ((y0, holes_y + 1), (holes_y, y1))]  # fmt: skip
     full = (2 * r + 1) ** 2
     supported = sum((c >= config.min_quadrant_support * (r + 1) ** 2).astype(int) for c in quads)
     ok = (n >= config.min_support * full) & (supported >= config.min_quadrants)
