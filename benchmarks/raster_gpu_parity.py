@@ -1,6 +1,8 @@
 """Parity of the pure-PyTorch rasterizer with gsplat's CUDA kernels on identical scenes: colours,
-alphas, expected depth and the gradients of every input (needs a CUDA GPU and gsplat 1.4.0); and,
-on gsplat, the separate depth pass (`render_expected_depth`) against the one-pass RGB+ED render.
+alphas, expected depth and the gradients of every input (needs a CUDA GPU and gsplat 1.4.0); on
+gsplat, the separate depth pass (`render_expected_depth`) against the one-pass RGB+ED render; and
+our dispatch's SH colours (camera centres in closed form, no `torch.inverse`) against
+`gsplat.rasterization`'s own.
 
     python -m benchmarks.raster_gpu_parity [--json parity.json]
 
@@ -73,6 +75,29 @@ def _depth_pass(scene, mode, weights, backend="gsplat") -> dict:
         "depth_max_abs": float((depth["two passes"] - depth["one pass"]).abs()[0, ..., 0][covered].max()),
         "grad_rel": {k: rel(grads["two passes"][k], grads["one pass"][k]) for k in INPUTS},
         "colour_means2d_rel": rel(grads["two passes"]["colour means2d"], grads["colour only"]["colour means2d"]),
+    }
+
+
+def _native_sh(scene, mode, weights) -> dict:
+    """`gsplat.rasterization` evaluating the SH itself against our dispatch (SH colours computed
+    before the call): largest difference of the render and of every input's gradient."""
+    import gsplat
+
+    outs, grads = {}, {}
+    for name in ("native", "dispatch"):
+        params = {k: scene[k].clone().requires_grad_(True) for k in INPUTS}
+        render = gsplat.rasterization if name == "native" else rasterization
+        out, alpha, _ = render(
+            params["means"], params["quats"], params["scales"], params["opacities"], params["colors"],
+            scene["viewmats"], scene["Ks"], scene["width"], scene["height"], sh_degree=scene["sh_degree"],
+            render_mode="RGB+ED", packed=False, rasterize_mode=mode,
+        )  # fmt: skip
+        (torch.cat([out, alpha], -1) * weights).sum().backward()
+        outs[name], grads[name] = out.detach(), {k: params[k].grad for k in INPUTS}
+    return {
+        "render_max_abs": float((outs["native"] - outs["dispatch"]).abs().max()),
+        "grad_rel": {k: float((grads["dispatch"][k] - grads["native"][k]).norm() / grads["native"][k].norm().clamp_min(1e-30))
+                     for k in INPUTS},  # fmt: skip
     }
 
 
@@ -174,6 +199,7 @@ def run_case(n, width, height, footprint, mode, device="cuda") -> dict:
         "grad_rel": {},
         "outliers": _explain_outliers(scene, mode, og, ot, ag, at),
         "depth_pass": _depth_pass(scene, mode, weights),
+        "native_sh": _native_sh(scene, mode, weights),
     }  # fmt: skip
     for k in grads["gsplat"]:
         g, t = grads["gsplat"][k], grads["torch"][k]
@@ -193,7 +219,8 @@ def main() -> None:
     table = Table(title=f"torch rasterizer vs gsplat {gsplat.__version__} CUDA on {torch.cuda.get_device_name()}")
     for col in ("case", "clamped px", "rgb mean|max (unclamped)", "alpha max", "ED mean|max (unclamped)",
                 "grad rel (means quats scales opac sh means2d absgrad)", "ms gsplat|torch",
-                "gsplat depth pass: ED max | grad rel max | colour means2d rel"):  # fmt: skip
+                "gsplat depth pass: ED max | grad rel max | colour means2d rel",
+                "our SH vs gsplat's: render max | grad rel max"):  # fmt: skip
         table.add_column(col)
     for r in rows:
         g, d = r["grad_rel"], r["depth_pass"]
@@ -206,6 +233,7 @@ def main() -> None:
             " ".join(f"{g[k]:.1e}" for k in ("means", "quats", "scales", "opacities", "colors", "means2d", "absgrad")),
             f"{r['gsplat_fwd_bwd_ms']:.2f} | {r['torch_fwd_bwd_ms']:.2f}",
             f"{d['depth_max_abs']:.1e} | {max(d['grad_rel'].values()):.1e} | {d['colour_means2d_rel']:.1e}",
+            f"{r['native_sh']['render_max_abs']:.1e} | {max(r['native_sh']['grad_rel'].values()):.1e}",
         )
     Console(width=200).print(table)
     if args.json:

@@ -69,7 +69,7 @@ def _override(config, assignments: list[str]) -> None:
         setattr(target, name, value)
 
 
-def build_config(method: str, data: Path, steps: int, out: Path, overrides: list[str]):
+def build_config(method: str, data: Path, steps: int, out: Path, overrides: list[str], common: list[str] = ()):
     if method == "splatfacto":
         from nerfstudio.configs.method_configs import method_configs
         from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
@@ -90,22 +90,64 @@ def build_config(method: str, data: Path, steps: int, out: Path, overrides: list
     config.vis = "tensorboard"
     config.output_dir = out
     config.machine.device_type = "cuda" if torch.cuda.is_available() else "cpu"
+    _override(config, list(common))
     if method != "splatfacto":
         _override(config, overrides)
     return config
 
 
-def _profile(step: int, fn):
-    """Run `fn` under torch.profiler and print the ops that cost the most time at this step."""
-    from torch.profiler import ProfilerActivity, profile
+class _WindowProfiler:
+    """torch.profiler over `steps` consecutive training steps from `start`: where a step's time goes.
 
-    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if torch.cuda.is_available() else [])
-    with profile(activities=activities) as prof:
+    Prints, per step: the wall time (inflated by the profiler's own overhead), the summed device
+    time of the kernels (a step whose kernels sum to much less than its wall time leaves the GPU
+    idle: it is host-bound), the kernel launches, and the ops that cost the most host and device
+    time. The table is also written to `table_path` when given."""
+
+    def __init__(self, start: int, steps: int, table_path: Path | None = None):
+        self.start, self.steps, self.table_path, self.prof, self.t0 = start, steps, table_path, None, 0.0
+
+    def covers(self, step: int) -> bool:
+        return self.start <= step < self.start + self.steps
+
+    def __call__(self, step: int, fn):
+        from torch.profiler import ProfilerActivity, profile
+
+        if step == self.start:
+            activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if torch.cuda.is_available() else [])
+            self.prof = profile(activities=activities)
+            self.prof.__enter__()
+            self.t0 = time.perf_counter()
         result = fn()
-    key = "self_cuda_time_total" if torch.cuda.is_available() else "self_cpu_time_total"
-    print(f"--- profile of step {step} ---")
-    print(prof.key_averages().table(sort_by=key, row_limit=25, max_name_column_width=60))
-    return result
+        if step == self.start + self.steps - 1 and self.prof is not None:
+            if torch.cuda.is_available():
+                torch.cuda.synchronize()
+            wall = (time.perf_counter() - self.t0) / self.steps
+            self.prof.__exit__(None, None, None)
+            self._report(wall)
+        return result
+
+    def _report(self, wall_s: float) -> None:
+        events = self.prof.key_averages()
+        cuda = torch.cuda.is_available()
+
+        def device_us(e):
+            return getattr(e, "self_device_time_total", getattr(e, "self_cuda_time_total", 0.0))
+
+        kernels = sum(device_us(e) for e in events) / self.steps
+        launches = sum(e.count for e in events if "LaunchKernel" in e.key) / self.steps
+        ops = sum(e.count for e in events if e.key.startswith("aten::")) / self.steps
+        lines = [f"--- profile of steps {self.start}..{self.start + self.steps - 1} ---",
+                 f"per step: wall {1e3 * wall_s:.2f} ms (under the profiler), kernels {kernels / 1e3:.2f} ms of device time, "
+                 f"{launches:.0f} kernel launches, {ops:.0f} aten ops"]  # fmt: skip
+        # cpu_time_total ranks the enclosing ranges (regsplatfacto's losses, Optimizer.step, backward)
+        sort = ["cpu_time_total", "self_cpu_time_total"] + (["self_cuda_time_total"] if cuda else [])
+        for key in sort:
+            lines.append(events.table(sort_by=key, row_limit=30, max_name_column_width=70))
+        text = "\n".join(lines)
+        print(text)
+        if self.table_path is not None:
+            self.table_path.write_text(text)
 
 
 BLOCK = 100  # steps per timed block
@@ -127,13 +169,13 @@ def _summary(block_ms: list[float]) -> dict:
     }
 
 
-def run(method: str, data: Path, steps: int, out: Path, overrides: list[str], profile_steps: set[int],
+def run(method: str, data: Path, steps: int, out: Path, overrides: list[str], common: list[str], profiler: _WindowProfiler | None = None,
         partial: Path | None = None, cprofile: Path | None = None, metrics: bool = True) -> dict:
     from nerfstudio.engine.trainer import Trainer
 
     from reloc.eval.recon import reconstruction_metrics
 
-    config = build_config(method, data, steps, out, overrides)
+    config = build_config(method, data, steps, out, overrides, common)
     config.set_timestamp()
     config.save_config()
     torch.manual_seed(config.machine.seed)
@@ -157,9 +199,9 @@ def run(method: str, data: Path, steps: int, out: Path, overrides: list[str], pr
         if mark["t"] is None:
             _sync()
             mark["t"] = time.perf_counter()
-        if step in profile_steps:
+        if profiler is not None and profiler.covers(step):
             mark["profiled"] = True
-            result = _profile(step, lambda: iteration(step))
+            result = profiler(step, lambda: iteration(step))
         else:
             result = iteration(step)
         mark["n"] += 1
@@ -215,9 +257,13 @@ def main() -> None:
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--set", nargs="*", default=[], metavar="PATH=VALUE",
                         help="config overrides for the regsplatfacto variants, e.g. pipeline.model.chamfer_start=200")
+    parser.add_argument("--set-all", nargs="*", default=[], metavar="PATH=VALUE",
+                        help="config overrides for every method, splatfacto included, e.g. pipeline.model.num_downscales=0")
     parser.add_argument("--partial", type=Path, default=None, help="timings so far, rewritten every 1000 steps")
-    parser.add_argument("--profile", nargs="*", type=int, default=[], metavar="STEP",
-                        help="print a torch.profiler table of these steps (their time is not representative)")
+    parser.add_argument("--profile", nargs=2, type=int, default=None, metavar=("START", "STEPS"),
+                        help="torch.profiler over STEPS steps from START: device vs wall time per step, top ops "
+                             "(those blocks are left out of the timings)")
+    parser.add_argument("--profile-dir", type=Path, default=None, help="write each method's profile table here")
     parser.add_argument("--cprofile", type=Path, default=None, metavar="FILE",
                         help="run under cProfile, print the top functions and dump FILE_<method> stats")
     parser.add_argument("--no-metrics", action="store_true", help="skip the Table I metrics after training (timing only)")
@@ -228,7 +274,11 @@ def main() -> None:
     rows = []
     for m in args.methods:  # the JSON is rewritten after each method, so a later cut keeps the earlier ones
         partial = args.partial and args.partial.with_name(f"{args.partial.stem}_{m}{args.partial.suffix}")
-        rows.append(run(m, args.data, args.steps, args.out, args.set, set(args.profile), partial, args.cprofile,
+        profiler = None
+        if args.profile:
+            table = args.profile_dir / f"profile_{m}.txt" if args.profile_dir else None
+            profiler = _WindowProfiler(*args.profile, table_path=table)
+        rows.append(run(m, args.data, args.steps, args.out, args.set, args.set_all, profiler, partial, args.cprofile,
                         not args.no_metrics))
         if args.json:
             args.json.write_text(json.dumps({"device": _device(), "torch": torch.__version__, "runs": rows}, indent=1))

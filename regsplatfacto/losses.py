@@ -7,6 +7,8 @@ in the submap frame. Validity masks are boolean `[H, W, 1]`.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
@@ -232,3 +234,75 @@ def masked_mean_pool(values: Tensor, valid: Tensor, factor: int) -> tuple[Tensor
     return out, (den[0].permute(1, 2, 0) > 0)
 
 
+
+
+@dataclass(frozen=True)
+class GeometricTerms:
+    """Which geometric terms a training step computes, and their settings. Hashable: with the input
+    shapes it keys the step's CUDA graph (regsplatfacto/graphs.py)."""
+
+    depth_weight: float = 0.0
+    """lambda_MVSD (0: no MVS depth term)."""
+    normal_weight: float = 0.0
+    """lambda_MVSN (0: no MVS normal term)."""
+    chamfer: bool = False
+    """Compute the (unweighted) symmetric LiDAR Chamfer term."""
+    factor: int = 1
+    """Downscale of the rendered view against the full-resolution priors."""
+    chamfer_samples: int = 4096
+    chamfer_reduction: str = "sum"
+    completeness_weight: float = 1.0
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Loss-dict names of the terms `geometric_losses` returns, in its order."""
+        on = (("mvs_depth", self.depth_weight > 0), ("mvs_normal", self.normal_weight > 0), ("lidar_chamfer", self.chamfer))
+        return tuple(name for name, active in on if active)
+
+
+def geometric_losses(terms: GeometricTerms, lidar: LidarCloud | None, depth: Tensor, covered: Tensor, K: Tensor,
+                     w2c_cv: Tensor, *priors: Tensor) -> tuple[Tensor, ...]:  # fmt: skip
+    """The geometric terms of one rendered view, in the order of `terms.names`: the weighted MVS
+    depth L1 and normal cosine, and the unweighted Chamfer term (its weight follows the schedule).
+
+    `depth [h, w, 1]` rendered z-depth and `covered [h, w, 1]` its pixels dense enough to take part;
+    `K [3, 3]` the intrinsics at that resolution; `w2c_cv [4, 4]` world-to-camera (OpenCV axes);
+    `priors`: the full-resolution MVS depth `[H, W, 1]` (if `terms.depth_weight`), then normals
+    `[H, W, 3]` (if `terms.normal_weight`), pooled here by `terms.factor`. Fixed shapes throughout
+    and no host sync on a GPU, so the whole function can be captured in a CUDA graph."""
+    out, priors = [], list(priors)
+    if terms.depth_weight > 0:
+        prior = priors.pop(0)
+        prior, valid = masked_mean_pool(prior, prior > 0, terms.factor)
+        out.append(terms.depth_weight * depth_l1(depth, prior, valid & covered))
+    if terms.normal_weight > 0:
+        prior = priors.pop(0)
+        prior, valid = masked_mean_pool(prior, prior.norm(dim=-1, keepdim=True) > 0.5, terms.factor)
+        normals, ok = normals_from_depth(depth, K, covered)
+        out.append(terms.normal_weight * normal_cosine(normals, torch.nn.functional.normalize(prior, dim=-1), ok & valid))
+    if terms.chamfer:
+        if lidar is None:
+            raise ValueError("the Chamfer term needs the submap's LiDAR cloud")
+        out.append(view_chamfer(terms, lidar, depth, covered, K, w2c_cv))
+    return tuple(out)
+
+
+def view_chamfer(terms: GeometricTerms, lidar: LidarCloud, depth: Tensor, covered: Tensor, K: Tensor,
+                 w2c_cv: Tensor) -> Tensor:  # fmt: skip
+    """Symmetric Chamfer between the rendered-depth points of one view and the LiDAR cloud:
+    accuracy (rendered -> LiDAR) + lambda_comp x completeness (in-view LiDAR -> rendered), over
+    `terms.chamfer_samples` points of each side (fixed-size samples with masks: no host sync)."""
+    h, w = depth.shape[:2]
+    pick, pick_ok = sample_where(covered.reshape(-1), terms.chamfer_samples)
+    R = w2c_cv[:3, :3].T  # camera-to-submap rotation
+    pts = points_from_depth(depth, K).reshape(-1, 3)[pick] @ R.T - R @ w2c_cv[:3, 3]
+    acc = chamfer_accuracy(pts, lidar, terms.chamfer_reduction, pick_ok)
+    cloud = lidar.on(depth.device)
+    inside, u, v, z = project(cloud, w2c_cv, K, w, h)
+    # LiDAR points well behind the rendered surface are hidden from this view: they would drag
+    # the near surface to the far one. Points where nothing is rendered yet stay.
+    d = depth.detach()[v, u, 0]
+    seen = inside & (~covered[v, u, 0] | (z <= 1.2 * d + 0.3))
+    lidar_pick, lidar_ok = sample_where(seen, terms.chamfer_samples)
+    comp = chamfer_completeness(cloud[lidar_pick], pts, terms.chamfer_reduction, lidar_ok, pick_ok)
+    return acc + terms.completeness_weight * comp

@@ -23,7 +23,6 @@ from __future__ import annotations
 import numpy as np
 import torch
 from nerfstudio.configs.base_config import MachineConfig, ViewerConfig
-from nerfstudio.engine.optimizers import AdamOptimizerConfig
 from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig
 from nerfstudio.engine.trainer import TrainerConfig
 from nerfstudio.pipelines.base_pipeline import VanillaPipelineConfig
@@ -31,6 +30,7 @@ from nerfstudio.plugins.types import MethodSpecification
 
 from regsplatfacto.data.dataparser import MetricSubmapDataParserConfig
 from regsplatfacto.data.dataset import RegDatamanagerConfig
+from regsplatfacto.fused import FusedAdamOptimizerConfig
 from regsplatfacto.model import RegSplatfactoModelConfig
 
 # torch >= 2.6 loads checkpoints with weights_only=True; nerfstudio pickles numpy scalars in its
@@ -40,10 +40,11 @@ torch.serialization.add_safe_globals([_np_core.multiarray.scalar, np.dtype, type
 
 
 def _optimizers(steps: int) -> dict:
-    """splatfacto's optimiser settings (nerfstudio 1.1.5), with decays over `steps`."""
+    """splatfacto's optimiser settings (nerfstudio 1.1.5), with decays over `steps`; torch's fused
+    Adam computes the same update in one kernel per parameter (regsplatfacto/fused.py)."""
 
     def adam(lr):
-        return AdamOptimizerConfig(lr=lr, eps=1e-15)
+        return FusedAdamOptimizerConfig(lr=lr, eps=1e-15)
 
     return {
         "means": {"optimizer": adam(1.6e-4), "scheduler": ExponentialDecaySchedulerConfig(lr_final=1.6e-6, max_steps=steps)},

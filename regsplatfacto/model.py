@@ -10,6 +10,7 @@ pure-PyTorch reference on a CPU.
 from __future__ import annotations
 
 import contextlib
+import functools
 from dataclasses import dataclass, field
 from typing import Dict, Literal, Type, Union
 
@@ -20,7 +21,9 @@ from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoMode
 from scipy.spatial import cKDTree
 
 from regsplatfacto import losses
+from regsplatfacto.fused import FusedSSIM
 from regsplatfacto.geometry import w2c_cv_from_c2w_gl
+from regsplatfacto.graphs import GraphCache
 from regsplatfacto.lpips import OfflineLPIPS
 from regsplatfacto.raster import rasterization, render_expected_depth
 from regsplatfacto.sync_free import PSNR, SyncFreeDefaultStrategy
@@ -65,6 +68,14 @@ class RegSplatfactoModelConfig(SplatfactoModelConfig):
     geometric losses still move every Gaussian but add none. Measured (docs/benchmarks.md): on the
     CPU no faster and slightly worse at 300 steps; on an H200 the second pass's backward costs
     ~5-7 ms per step more than it saves, so "total" stays the default."""
+    max_gaussians: int = 0
+    """Gaussian budget: densification stops growing the count past it, keeping the candidates of
+    largest screen-space gradient (`SyncFreeDefaultStrategy.max_gaussians`); 0: no budget, as the
+    paper. A step costs about in proportion to the count once the host keeps up (docs/benchmarks.md)."""
+    cuda_graphs: bool = True
+    """On a GPU, capture the geometric losses (forward and backward) in CUDA graphs, one per
+    resolution of the schedule and set of active terms (regsplatfacto/graphs.py): the same numbers
+    without the host launching their ~700 kernels at every step."""
     rasterizer: Literal["auto", "gsplat", "torch"] = "auto"
     """auto: gsplat's CUDA kernels for CUDA tensors, the pure-PyTorch reference otherwise."""
     metric_scale: bool = True
@@ -102,6 +113,9 @@ class RegSplatfactoModel(SplatfactoModel):
                                  "variant without MVS supervision")  # fmt: skip
         if cfg.chamfer_weight > 0 and "lidar_xyz" not in meta:
             raise ValueError(f"{submap}: the Chamfer loss needs the LiDAR cloud (metric-submap dataparser)")
+        if max(cfg.depth_loss_weight, cfg.normal_loss_weight, cfg.chamfer_weight) > 0 and not cfg.output_depth_during_training:
+            raise ValueError("the MVS and Chamfer losses need the rendered depth: set "
+                             "--pipeline.model.output-depth-during-training True or turn those losses off")  # fmt: skip
         # Seeds go to splatfacto without colours (its colour branch calls .cuda()); colours are set below.
         colours = None
         if cfg.lidar_init and self.seed_points is not None:
@@ -121,14 +135,18 @@ class RegSplatfactoModel(SplatfactoModel):
             self.gauss_params["features_dc"].data.copy_(dc)
 
         self.lidar = losses.LidarCloud(meta["lidar_xyz"]) if "lidar_xyz" in meta else None
-        # The same densification and metrics, without making every training step wait for the GPU.
-        self.strategy, self.psnr = SyncFreeDefaultStrategy.from_strategy(self.strategy), PSNR()
+        # The same densification and metrics, without making every training step wait for the GPU,
+        # and the same SSIM in fewer kernel launches.
+        self.strategy = SyncFreeDefaultStrategy.from_strategy(self.strategy, max_gaussians=cfg.max_gaussians)
+        self.psnr = PSNR()
+        self.ssim = FusedSSIM(data_range=1.0)
         self.scene_scale = 1.0
         if cfg.metric_scale and meta.get("camera_centres") is not None:
             c = meta["camera_centres"]
             self.scene_scale = max(1.0, 1.1 * float((c - c.mean(0)).norm(dim=-1).max()))
         self.strategy_state = self.strategy.initialize_state(scene_scale=self.scene_scale)
         self._view = None
+        self.loss_graphs = GraphCache(enabled=cfg.cuda_graphs)
 
     def k_nearest_sklearn(self, x: torch.Tensor, k: int):
         """splatfacto's initial-scale neighbours, by scipy's KD-tree (exact, like scikit-learn's,
@@ -201,7 +219,7 @@ class RegSplatfactoModel(SplatfactoModel):
         self.info.pop("pairs", None)
         if self.training:
             self.strategy.step_pre_backward(self.gauss_params, self.optimizers, self.strategy_state, self.step, self.info)
-            self._view = (K[0], viewmat[0], H, W)
+            self._view = (K[0], viewmat[0])  # intrinsics at this resolution, w2c (OpenCV)
         background = self._get_background_color()
         rgb = torch.clamp(render[..., :3] + (1 - alpha) * background, 0.0, 1.0)
         if self.config.use_bilateral_grid and self.training and camera.metadata and "cam_idx" in camera.metadata:
@@ -216,43 +234,31 @@ class RegSplatfactoModel(SplatfactoModel):
         loss = super().get_loss_dict(outputs, batch, metrics_dict)
         if not self.training or self._view is None:
             return loss
-        cfg = self.config
-        K, w2c, H, W = self._view
-        depth, covered = outputs["depth"], outputs["accumulation"] > cfg.min_accumulation
-        factor = self._get_downscale_factor()
-        if cfg.depth_loss_weight > 0:
-            prior = batch["depth_prior"].to(self.device)
-            prior, valid = losses.masked_mean_pool(prior, prior > 0, factor)
-            loss["mvs_depth"] = cfg.depth_loss_weight * losses.depth_l1(depth, prior, valid & covered)
-        if cfg.normal_loss_weight > 0:
-            prior = batch["normal_prior"].to(self.device)
-            prior, valid = losses.masked_mean_pool(prior, prior.norm(dim=-1, keepdim=True) > 0.5, factor)
-            prior = torch.nn.functional.normalize(prior, dim=-1)
-            normals, ok = losses.normals_from_depth(depth, K, covered)
-            loss["mvs_normal"] = cfg.normal_loss_weight * losses.normal_cosine(normals, prior, ok & valid)
-        weight = losses.chamfer_weight(self.step, cfg.chamfer_start, cfg.chamfer_end, cfg.chamfer_weight)
-        if weight > 0:
-            loss["lidar_chamfer"] = weight * self.chamfer(depth, covered, K, w2c, H, W)
+        with torch.profiler.record_function("regsplatfacto.geometric_losses"):  # a named range in profiles
+            loss.update(self._geometric_losses(outputs, batch))
         return loss
 
-    def chamfer(self, depth, covered, K, w2c, H, W) -> torch.Tensor:
-        """Symmetric Chamfer between the rendered-depth points of this view and the LiDAR cloud:
-        accuracy (rendered → LiDAR) + lambda_comp x completeness (in-view LiDAR → rendered).
-        Samples are fixed-size with masks (`losses.sample_where`): no host sync on a GPU."""
+    def _geometric_losses(self, outputs, batch) -> Dict[str, torch.Tensor]:
+        """This step's MVS and Chamfer terms (`losses.geometric_losses`), through a CUDA graph on a GPU."""
         cfg = self.config
-        pick, pick_ok = losses.sample_where(covered.reshape(-1), cfg.chamfer_samples)
-        R = w2c[:3, :3].T  # camera-to-submap rotation
-        pts = losses.points_from_depth(depth, K).reshape(-1, 3)[pick] @ R.T - R @ w2c[:3, 3]
-        acc = losses.chamfer_accuracy(pts, self.lidar, cfg.chamfer_reduction, pick_ok)
-        lidar = self.lidar.on(self.device)
-        inside, u, v, z = losses.project(lidar, w2c, K, W, H)
-        # LiDAR points well behind the rendered surface are hidden from this view: they would drag
-        # the near surface to the far one. Points where nothing is rendered yet stay.
-        d = depth.detach()[v, u, 0]
-        seen = inside & (~covered[v, u, 0] | (z <= 1.2 * d + 0.3))
-        lidar_pick, lidar_ok = losses.sample_where(seen, cfg.chamfer_samples)
-        comp = losses.chamfer_completeness(lidar[lidar_pick], pts, cfg.chamfer_reduction, lidar_ok, pick_ok)
-        return acc + cfg.completeness_weight * comp
+        K, w2c = self._view
+        weight = losses.chamfer_weight(self.step, cfg.chamfer_start, cfg.chamfer_end, cfg.chamfer_weight)
+        terms = losses.GeometricTerms(
+            depth_weight=cfg.depth_loss_weight, normal_weight=cfg.normal_loss_weight, chamfer=weight > 0,
+            factor=self._get_downscale_factor(), chamfer_samples=cfg.chamfer_samples,
+            chamfer_reduction=cfg.chamfer_reduction, completeness_weight=cfg.completeness_weight,
+        )  # fmt: skip
+        if not terms.names:
+            return {}
+        priors = [batch[key].to(self.device) for key, on in (("depth_prior", terms.depth_weight > 0),
+                                                              ("normal_prior", terms.normal_weight > 0)) if on]  # fmt: skip
+        covered = outputs["accumulation"].detach() > cfg.min_accumulation
+        values = self.loss_graphs(terms, functools.partial(losses.geometric_losses, terms, self.lidar),
+                                  outputs["depth"], covered, K, w2c, *priors)  # fmt: skip
+        loss = dict(zip(terms.names, values))
+        if "lidar_chamfer" in loss:
+            loss["lidar_chamfer"] = weight * loss["lidar_chamfer"]
+        return loss
 
     def get_metrics_dict(self, outputs, batch) -> Dict[str, torch.Tensor]:
         metrics = super().get_metrics_dict(outputs, batch)

@@ -8,6 +8,7 @@ computes the same numbers as the original with fixed shapes:
 - `SyncFreeDefaultStrategy`: gsplat 1.4's `DefaultStrategy._update_state` selects the visible
   Gaussians with `torch.where`; here the same sums are masked. When depth was rendered in a pass
   of its own (`raster.render_expected_depth`), that pass's gradient is taken out of the statistic.
+  It can also cap the Gaussian count (`max_gaussians`), which bounds the cost of a step.
 - `PSNR`: torchmetrics' `PeakSignalNoiseRatio` (as splatfacto calls it in `get_metrics_dict`)
   syncs its state at every call; here it is one tensor expression.
 """
@@ -32,10 +33,38 @@ class SyncFreeDefaultStrategy(DefaultStrategy):
     pass alone; `absgrad` needs no correction (the depth pass does not write `means2d.absgrad`)."""
 
     depth_pass_key: str = "means2d_depth"
+    max_gaussians: int = 0
+    """A budget: at each refinement only the candidates with the largest mean gradient grow
+    (duplicate or split) that keep the count within it; 0: no budget (gsplat's behaviour)."""
 
     @classmethod
-    def from_strategy(cls, strategy: DefaultStrategy) -> "SyncFreeDefaultStrategy":
-        return cls(**{f.name: getattr(strategy, f.name) for f in fields(DefaultStrategy)})
+    def from_strategy(cls, strategy: DefaultStrategy, **changes) -> "SyncFreeDefaultStrategy":
+        return cls(**{f.name: getattr(strategy, f.name) for f in fields(DefaultStrategy)}, **changes)
+
+    @torch.no_grad()
+    def _grow_gs(self, params, optimizers, state: Dict[str, Any], step: int):
+        if self.max_gaussians > 0:
+            self._hold_to_budget(params, state, step)
+        return super()._grow_gs(params, optimizers, state, step)
+
+    def _hold_to_budget(self, params, state: Dict[str, Any], step: int) -> None:
+        """Clear the running statistics of the growth candidates that would take the count past
+        `max_gaussians`, lowest mean gradient first, so that gsplat's `_grow_gs` (which reads them
+        and has them reset after the refinement) passes them over. A duplicate adds one Gaussian,
+        a split one (two replace one); a Gaussian can be both."""
+        grads = state["grad2d"] / state["count"].clamp_min(1)
+        high = grads > self.grow_grad2d
+        small = torch.exp(params["scales"]).max(dim=-1).values <= self.grow_scale3d * state["scene_scale"]
+        split = high & ~small
+        if step < self.refine_scale2d_stop_iter:
+            split = split | (state["radii"] > self.grow_scale2d)
+        cost = (high & small).long() + split.long()  # Gaussians each candidate adds
+        order = torch.argsort(torch.where(cost > 0, grads, -1.0), descending=True)
+        room = max(self.max_gaussians - len(grads), 0)
+        over = order[torch.cumsum(cost[order], 0) > room]
+        state["grad2d"][over] = 0.0
+        if step < self.refine_scale2d_stop_iter:
+            state["radii"][over] = 0.0
 
     def _update_state(self, params, state: Dict[str, Any], info: Dict[str, Any], packed: bool = False):
         depth_pass = info.get(self.depth_pass_key)

@@ -135,3 +135,52 @@ def test_grid_nearest_agrees_with_kdtree():
         assert (grid - exact < 1e-6).float().mean() >= exact_share
         assert ((grid - exact) / exact).max() <= max_rel + 1e-6
 
+
+
+def _plane_view(width=48, height=36, factor=2, offset=0.0):
+    """A fronto-parallel-tilted plane z = 4 / (1 - 0.3 x) seen from the origin (OpenCV camera = submap
+    frame): rendered depth (plus `offset` metres), full-resolution priors of the truth, and a dense
+    LiDAR cloud on the plane."""
+    f = 0.8 * width
+    K = torch.tensor([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
+    Kf = K.clone()
+    Kf[:2] *= factor
+
+    def plane(w, h, k):
+        v, u = torch.meshgrid(torch.arange(h) + 0.5, torch.arange(w) + 0.5, indexing="ij")
+        return (4.0 / (1 - 0.3 * (u - k[0, 2]) / k[0, 0]))[..., None]
+
+    prior = plane(width * factor, height * factor, Kf)
+    normal = torch.nn.functional.normalize(torch.tensor([0.3, 0.0, -1.0]), dim=0).expand(*prior.shape[:2], 3)
+    g = torch.Generator().manual_seed(0)
+    x = (torch.rand(20000, generator=g) - 0.5) * 1.2 * width / f
+    y = (torch.rand(20000, generator=g) - 0.5) * 1.2 * height / f
+    z = 4.0 / (1 - 0.3 * x)
+    cloud = torch.stack([x * z, y * z, z], -1)
+    depth = (plane(width, height, K) + offset).requires_grad_(True)
+    covered = torch.ones(height, width, 1, dtype=torch.bool)
+    return depth, covered, K, torch.eye(4), prior, normal.clone(), losses.LidarCloud(cloud)
+
+
+def test_geometric_losses_of_a_plane():
+    """The composed terms against the geometry: the true depth costs nothing against its own priors
+    (up to the pooling of a curved depth map and finite differences) and lies on its LiDAR cloud;
+    a 10 cm offset costs 0.05 x 0.1 in depth L1, leaves the normals alone and puts every rendered
+    point 0.1 x |n_z| = 0.096 m off the plane (the accuracy term, completeness weighted 0 here)."""
+    terms = losses.GeometricTerms(depth_weight=0.05, normal_weight=0.1, chamfer=True, factor=2,
+                                  chamfer_samples=512, chamfer_reduction="mean", completeness_weight=0.0)  # fmt: skip
+    assert terms.names == ("mvs_depth", "mvs_normal", "lidar_chamfer")
+    depth, covered, K, w2c, prior, normal, lidar = _plane_view()
+    d, n, c = (float(v) for v in losses.geometric_losses(terms, lidar, depth.detach(), covered, K, w2c, prior, normal))
+    assert d < 0.05 * 2e-3 and n < 0.1 * 1e-4 and c < 0.03  # c: the cloud's spacing (~3.7 cm)
+    depth, *_ = _plane_view(offset=0.1)
+    d, n, c = losses.geometric_losses(terms, lidar, depth, covered, K, w2c, prior, normal)
+    assert float(d) == pytest.approx(0.05 * 0.1, rel=0.03)
+    assert float(n) < 0.1 * 1e-4
+    assert float(c) == pytest.approx(0.1 / math.sqrt(1.09), abs=0.01)
+    (d + n + c).backward()
+    assert float(depth.grad.sum()) > 0  # descending it pulls the surface back towards the camera
+    # Only the active terms are returned, and priors are needed only for the MVS ones.
+    only = losses.GeometricTerms(chamfer=True, chamfer_samples=512)
+    assert only.names == ("lidar_chamfer",)
+    assert len(losses.geometric_losses(only, lidar, depth.detach(), covered, K, w2c)) == 1

@@ -66,17 +66,36 @@ def rasterization(
     checks); "gsplat" forces gsplat and raises for CPU tensors. See `rasterization_torch` for
     shapes, frames and the returned `meta`.
     """
+    gsplat_backend = resolve_backend(backend, means.is_cuda) == "gsplat"
+    if gsplat_backend and sh_degree is not None:
+        colors, sh_degree = _sh_colors_gsplat(means, colors, viewmats, sh_degree), None
     kwargs = dict(
         near_plane=near_plane, far_plane=far_plane, radius_clip=radius_clip, eps2d=eps2d, sh_degree=sh_degree,
         packed=packed, tile_size=tile_size, backgrounds=backgrounds, render_mode=render_mode,
         sparse_grad=sparse_grad, absgrad=absgrad, rasterize_mode=rasterize_mode, channel_chunk=channel_chunk,
         covars=covars,
     )  # fmt: skip
-    if resolve_backend(backend, means.is_cuda) == "gsplat":
+    if gsplat_backend:
         import gsplat  # imported here: nothing of gsplat's CUDA side is loaded on CPU-only paths
 
         return gsplat.rasterization(means, quats, scales, opacities, colors, viewmats, Ks, width, height, **kwargs)
     return rasterization_torch(means, quats, scales, opacities, colors, viewmats, Ks, width, height, **kwargs)
+
+
+def _sh_colors_gsplat(means: Tensor, coeffs: Tensor, viewmats: Tensor, sh_degree: int) -> Tensor:
+    """Colours `[C, N, 3]` from SH coefficients `[N, K, 3]` or `[C, N, K, 3]` seen from the cameras of
+    `viewmats [C, 4, 4]` (world-to-camera), as gsplat 1.4's `rasterization` computes them (its SH
+    kernel, then `+ 0.5` clamped at 0), but with the camera centres from the rigid inverse in closed
+    form: gsplat's `torch.inverse(viewmats)` makes the host wait for the GPU at every call (the
+    error check of `linalg.inv`). gsplat evaluates only Gaussians in view; the others get colours
+    here too, which no pixel uses."""
+    from gsplat import spherical_harmonics
+
+    rot, trans = viewmats[:, :3, :3], viewmats[:, :3, 3]
+    centres = -torch.einsum("cji,cj->ci", rot, trans)  # -R^T t  [C, 3]
+    dirs = means[None, :, :] - centres[:, None, :]  # [C, N, 3]
+    shs = coeffs.expand(len(viewmats), -1, -1, -1) if coeffs.dim() == 3 else coeffs
+    return torch.clamp_min(spherical_harmonics(sh_degree, dirs, shs) + 0.5, 0.0)
 
 
 def render_expected_depth(meta: Dict, backend: Backend = "auto") -> Tuple[Tensor, Tensor, Tensor]:
