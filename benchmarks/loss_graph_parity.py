@@ -72,6 +72,8 @@ def parity(device: str, calls: int = 3) -> dict:
             "value_rel": [abs(a - b) / max(abs(a), 1e-12) for a, b in zip(ve, vg)],
             "depth_grad_rel": float((gg - ge).norm() / ge.norm().clamp_min(1e-30)),
         })  # fmt: skip
+    if len(cache) != 1:
+        raise SystemExit(f"expected one captured graph, got {len(cache)}: {cache.failed}")
     return {"graphs": len(cache), "calls": rows}
 
 

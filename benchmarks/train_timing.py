@@ -238,6 +238,9 @@ def run(method: str, data: Path, steps: int, out: Path, overrides: list[str], co
         "config": str(config.get_base_dir() / "config.yml"),
     }  # fmt: skip
     result["gaussians"] = int(trainer.pipeline.model.means.shape[0])
+    graphs = getattr(trainer.pipeline.model, "loss_graphs", None)
+    if graphs is not None:  # regsplatfacto: how many CUDA graphs the geometric losses ran through
+        result.update(cuda_graphs=len(graphs), cuda_graph_failures=graphs.failed)
     if metrics:
         trainer.pipeline.eval()
         result.update(reconstruction_metrics(trainer.pipeline))

@@ -13,7 +13,10 @@ from __future__ import annotations
 from typing import Callable, Hashable
 
 import torch
+from rich.console import Console
 from torch import Tensor
+
+CONSOLE = Console()
 
 
 class GraphCache:
@@ -28,9 +31,12 @@ class GraphCache:
     def __init__(self, enabled: bool = True, warmup: int = 3):
         self.enabled, self.warmup = enabled, warmup
         self._graphs: dict[Hashable, Callable] = {}
+        self.failed: list[str] = []
+        """Why each signature that could not be captured runs eagerly."""
 
     def __len__(self) -> int:
-        return len(self._graphs)
+        """The number of captured graphs."""
+        return len(self._graphs) - len(self.failed)
 
     def __call__(self, key: Hashable, fn: Callable[..., tuple[Tensor, ...]], *args: Tensor) -> tuple[Tensor, ...]:
         if not (self.enabled and args and args[0].is_cuda):
@@ -40,7 +46,13 @@ class GraphCache:
         if graphed is None:
             # Fresh leaves as the static inputs: the capture's warm-up runs never touch the caller's graph.
             static = tuple(a.detach().clone().requires_grad_(a.requires_grad) for a in args)
-            graphed = torch.cuda.make_graphed_callables(fn, static, num_warmup_iters=self.warmup,
-                                                        allow_unused_input=True)  # fmt: skip
+            try:
+                graphed = torch.cuda.make_graphed_callables(fn, static, num_warmup_iters=self.warmup,
+                                                            allow_unused_input=True)  # fmt: skip
+            except RuntimeError as err:  # an op that cannot be captured: say so, and run this one eagerly
+                CONSOLE.print(f"[yellow]regsplatfacto: CUDA graph capture failed for {key} ({err}); "
+                              "these calls run eagerly (slower, same numbers)[/yellow]")  # fmt: skip
+                graphed = fn
+                self.failed.append(f"{key}: {err}")
             self._graphs[signature] = graphed
         return graphed(*args)
