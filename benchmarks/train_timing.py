@@ -131,10 +131,11 @@ class _WindowProfiler:
         events = self.prof.key_averages()
         cuda = torch.cuda.is_available()
 
-        def device_us(e):
-            return getattr(e, "self_device_time_total", getattr(e, "self_cuda_time_total", 0.0))
+        from torch.autograd import DeviceType
 
-        kernels = sum(device_us(e) for e in events) / self.steps
+        # As torch's own table totals it: device-side events only, user annotations (ranges) left out.
+        kernels = sum(e.self_device_time_total for e in events
+                      if e.device_type == DeviceType.CUDA and not e.is_user_annotation) / self.steps  # fmt: skip
         launches = sum(e.count for e in events if "LaunchKernel" in e.key) / self.steps
         ops = sum(e.count for e in events if e.key.startswith("aten::")) / self.steps
         lines = [f"--- profile of steps {self.start}..{self.start + self.steps - 1} ---",
