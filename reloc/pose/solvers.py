@@ -58,7 +58,7 @@ def _normal_equations(origins: Tensor, directions: Tensor, weights: Optional[Ten
 def lines_condition(directions: Tensor, weights: Optional[Tensor] = None) -> Tensor:
     """Conditioning `lambda_min / lambda_max` of `A = sum_i w_i (I - d_i d_i^T)`, `[..., M, 3] -> [...]`.
 
-    In [0, 1/2]: 0 when all lines are parallel, 1/2 for isotropic directions.
+    In [0, 1]: 0 when all lines are parallel, 1 for isotropic directions.
     """
     A, _, _, _ = _normal_equations(torch.zeros_like(directions), directions, weights)
     ev = torch.linalg.eigvalsh(A)
@@ -170,14 +170,21 @@ def robust_centre_from_lines(
     for _ in range(iters):
         dist = line_distances(o64, d64, best)
         w = w0 / (1 + (dist / threshold).square())
-        new = centre_from_lines(o64, d64, w, min_condition=min_condition).to(torch.float64)
+        # Cauchy factors are positive, so A stays as well conditioned as the lines checked above
+        # allow; the conditioning of the final weights is checked once, after the loop.
+        A, b, o_bar, _ = _normal_equations(o64, d64, w)
+        new = torch.linalg.solve(A, b[..., None])[..., 0] + o_bar
         moved = float((new - best).norm())
         best = new
         if moved < 1e-9 * max(1.0, threshold):
             break
     dist = line_distances(o64, d64, best)
-    inl = dist < threshold
     w = w0 / (1 + (dist / threshold).square())
+    condition = float(lines_condition(d64, w))
+    if not condition >= min_condition:
+        raise DegenerateLinesError(f"IRLS weights leave the lines degenerate: condition {condition:.3g} < {min_condition:g}",
+                                   condition)  # fmt: skip
+    inl = dist < threshold
     wi = w0 * inl
     resid = float(torch.sqrt((wi * dist.square()).sum() / wi.sum().clamp_min(1e-300)))
     return RobustCentre(
@@ -185,7 +192,7 @@ def robust_centre_from_lines(
         inliers=inl,
         distances=dist.to(origins.dtype),
         weights=w.to(origins.dtype),
-        condition=float(lines_condition(d64, w)),
+        condition=condition,
         residual=resid,
         inlier_fraction=float(wi.sum() / w0.sum().clamp_min(1e-300)),
     )
