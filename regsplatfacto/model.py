@@ -75,7 +75,7 @@ class RegSplatfactoModelConfig(SplatfactoModelConfig):
     cuda_graphs: bool = True
     """On a GPU, capture the geometric losses (forward and backward) in CUDA graphs, one per
     resolution of the schedule and set of active terms (regsplatfacto/graphs.py): the same numbers
-    without the host launching their ~700 kernels at every step."""
+    without the host launching their ~400 kernels at every step."""
     rasterizer: Literal["auto", "gsplat", "torch"] = "auto"
     """auto: gsplat's CUDA kernels for CUDA tensors, the pure-PyTorch reference otherwise."""
     metric_scale: bool = True
