@@ -42,11 +42,8 @@ def _view(width: int, height: int, factor: int, lidar_points: int, seed: int, de
     ys = (torch.rand(lidar_points, generator=g) - 0.5) * 0.9 * height / f
     zs = 4.0 / (1 - 0.3 * xs)
     cloud = torch.stack([xs * zs, ys * zs, zs], -1)
-    K_view = K.clone()
-    w2c = torch.eye(4)
-    to = dict(device=device)
-    return (depth.to(**to).requires_grad_(True), covered.to(**to), K_view.to(**to), w2c.to(**to),
-            depth_prior.to(**to), normal_prior.to(**to)), cloud  # fmt: skip
+    inputs = (depth, covered, K, torch.eye(4), depth_prior, normal_prior)  # w2c: identity
+    return tuple(t.to(device) for t in inputs), cloud
 
 
 def parity(device: str, calls: int = 3) -> dict:
