@@ -1,11 +1,15 @@
-"""Pack a synthetic submap small enough to carry to the GPU machine, and unpack it there.
+"""Pack one submap of a synthetic world, with the world's queries relevant to it, small enough to
+carry to the GPU machine; unpack it there as a one-submap world.
 
-    python -m benchmarks.gpu.bundle pack WORLD/submap_010 .gpu/bench/submap_010
-    python -m benchmarks.gpu.bundle unpack .gpu/bench/submap_010 /tmp/submap_010
+    python -m benchmarks.gpu.bundle pack WORLD submap_010 .gpu/bench/submap_010
+    python -m benchmarks.gpu.bundle unpack .gpu/bench/submap_010 /tmp/world    # -> /tmp/world/submap_010
 
-Packing keeps images, LiDAR and transforms.json, and stores the exact depth as 16-bit PNG
-millimetres (48 KB instead of 1.4 MB a frame at 688x512). Unpacking restores float32 depth (1 mm
-steps) and writes oracle MVS priors from it (reloc.mvs.priors.write_exact_priors).
+Packing keeps the submap's images, LiDAR and transforms.json, and stores its exact depth as 16-bit
+PNG millimetres (48 KB instead of 1.4 MB a frame at 688x512). It also keeps the submap's entry of
+map.json and the queries whose `relevant_submaps` name it (images only; their relevance list cut
+to this submap). Unpacking restores float32 depth (1 mm steps), writes oracle MVS priors from it
+(reloc.mvs.priors.write_exact_priors), and writes map.json and queries.json of the one-submap
+world, so `train_timing --data /tmp/world/submap_010` and `sixdgs_pose --world /tmp/world` both run.
 """
 
 from __future__ import annotations
@@ -19,7 +23,8 @@ import numpy as np
 from PIL import Image
 
 
-def pack(src: Path, dst: Path) -> None:
+def pack(world: Path, submap: str, dst: Path) -> None:
+    src = world / submap
     dst.mkdir(parents=True, exist_ok=True)
     shutil.copytree(src / "images", dst / "images", dirs_exist_ok=True)
     shutil.copy(src / "lidar.ply", dst / "lidar.ply")
@@ -31,11 +36,34 @@ def pack(src: Path, dst: Path) -> None:
         Image.fromarray(np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)).save(dst / "depth_mm" / f"{name}.png")
     (dst / "transforms.json").write_text(json.dumps(meta, indent=1))
 
+    world_map = json.loads((world / "map.json").read_text())
+    entries = [s for s in world_map["submaps"] if s["name"] == submap]
+    if not entries:
+        raise SystemExit(f"{world / 'map.json'} lists no submap {submap!r}")
+    queries = json.loads((world / "queries.json").read_text())
+    keep = []
+    for q in queries["queries"]:
+        if submap in q.get("relevant_submaps", []):
+            q = {k: v for k, v in q.items() if k != "gt_depth_file_path"}
+            q["relevant_submaps"] = [submap]
+            (dst / "queries" / Path(q["file_path"]).parent).mkdir(parents=True, exist_ok=True)
+            shutil.copy(world / q["file_path"], dst / "queries" / q["file_path"])
+            keep.append(q)
+    world_meta = {"map": {**world_map, "submaps": [{**entries[0], "path": submap}]},
+                  "queries": {**queries, "queries": keep, "bundle_subset": f"queries relevant to {submap}"}}  # fmt: skip
+    (dst / "world.json").write_text(json.dumps(world_meta, indent=1))
+    print(f"{submap}: {len(meta['frames'])} keyframes, {len(keep)} queries -> {dst}")
 
-def unpack(src: Path, dst: Path) -> None:
+
+def unpack(src: Path, world: Path) -> None:
     from reloc.mvs.priors import write_exact_priors
 
-    shutil.copytree(src, dst, dirs_exist_ok=True)
+    world_meta = json.loads((src / "world.json").read_text())
+    submap = world_meta["map"]["submaps"][0]["name"]
+    dst = world / submap
+    shutil.copytree(src, dst, dirs_exist_ok=True, ignore=shutil.ignore_patterns("queries", "world.json"))
+    if (src / "queries").is_dir():
+        shutil.copytree(src / "queries", world, dirs_exist_ok=True)
     meta = json.loads((dst / "transforms.json").read_text())
     (dst / "gt_depth").mkdir(exist_ok=True)
     for f in meta["frames"]:
@@ -45,7 +73,14 @@ def unpack(src: Path, dst: Path) -> None:
         np.save(dst / f["gt_depth_file_path"], depth)
     (dst / "transforms.json").write_text(json.dumps(meta, indent=1))
     write_exact_priors(dst)
+    (world / "map.json").write_text(json.dumps(world_meta["map"], indent=1))
+    (world / "queries.json").write_text(json.dumps(world_meta["queries"], indent=1))
 
 
 if __name__ == "__main__":
-    {"pack": pack, "unpack": unpack}[sys.argv[1]](Path(sys.argv[2]), Path(sys.argv[3]))
+    if len(sys.argv) == 5 and sys.argv[1] == "pack":
+        pack(Path(sys.argv[2]), sys.argv[3], Path(sys.argv[4]))
+    elif len(sys.argv) == 4 and sys.argv[1] == "unpack":
+        unpack(Path(sys.argv[2]), Path(sys.argv[3]))
+    else:
+        raise SystemExit(__doc__)

@@ -1,0 +1,31 @@
+# Source on the device machine, from the repository root: `. benchmarks/gpu/setup_site.sh`.
+# Installs the carried wheels (.whl/ -> /tmp/site, and .gpu6/whl/ -> /tmp/site6 when carried), makes
+# gsplat load .gpu/gsplat_cuda.so when carried (else gsplat JIT-builds into /tmp/ext on first use:
+# ~4 min; `gsplat_build_to DIR` builds it now and copies the .so there), unpacks the bundled
+# submap .gpu/bench/submap_010 as the one-submap world /tmp/world (benchmarks/gpu/bundle.py), and
+# exports PYTHONPATH. Re-sourcing on a warm
+# machine skips what is already there. See docs/benchmarks.md, "Running the GPU benchmarks".
+export PYTHONUNBUFFERED=1 TORCH_EXTENSIONS_DIR=/tmp/ext
+_pip() { python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$1" "${@:2}"; }
+if [ ! -d /tmp/site/gsplat ]; then
+  _pip /tmp/site .whl/*.whl || return 1
+fi
+if [ -d .gpu6/whl ] && [ ! -e /tmp/site6/.done ]; then
+  _pip /tmp/site6 .gpu6/whl/*.whl && touch /tmp/site6/.done || return 1
+fi
+export PYTHONPATH=/tmp/site6:/tmp/site:$PWD
+if [ -f .gpu/gsplat_cuda.so ]; then
+  python3 benchmarks/gpu/prebuilt_gsplat.py /tmp/site .gpu/gsplat_cuda.so || return 1
+fi
+if [ -d .gpu/bench/submap_010 ] && [ ! -f /tmp/world/map.json ]; then
+  python3 -m benchmarks.gpu.bundle unpack .gpu/bench/submap_010 /tmp/world >/dev/null || return 1
+fi
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
+[ -f .gpu/commit.txt ] && echo "code: $(cat .gpu/commit.txt)"
+
+gsplat_build_to() {  # JIT-build gsplat's CUDA extension (timed) and copy it to $1
+  local t0=$SECONDS
+  python3 -c "from gsplat.cuda._backend import _C; assert _C is not None, 'gsplat build failed'" || return 1
+  echo "gsplat JIT build: $((SECONDS - t0)) s"
+  cp /tmp/ext/gsplat_cuda/gsplat_cuda.so "$1/"
+}
