@@ -1,7 +1,8 @@
 """PnP baseline accuracy and time per matcher: every inner keyframe of each submap is relocalized
 from its two neighbours (depth from the world's exact depth maps), with each registered matcher.
 
-    python -m benchmarks.pnp_matchers --world WORLD_OR_SUBMAP [--matchers sift aliked-lightglue] [--json out.json]
+    python -m benchmarks.pnp_matchers --world WORLD_OR_SUBMAP [--matchers sift aliked-lightglue] [--json out.json] \
+        [--device cuda]
 
 An upper bound of the baseline (neighbouring views, exact depth); `reloc-eval` measures it on the
 queries with depth rendered from the Gaussians.
@@ -26,7 +27,11 @@ from reloc.mapdata import load_map
 from reloc.pose.features import make_matcher
 from reloc.pose.pnp import PnPConfig, Reference, estimate_pose_pnp
 
-MATCHER_KWARGS = {"sift": {"upscale": 2.0}}  # SIFT needs the octaves of a 2x image on small renders
+
+def _matcher_kwargs(name: str, device: str) -> dict:
+    """SIFT runs on the host (OpenCV) and needs the octaves of a 2x image on small renders; the
+    learned matchers run on `device`."""
+    return {"upscale": 2.0} if name == "sift" else {"device": device}
 
 
 def _reference(kf) -> Reference:
@@ -34,8 +39,8 @@ def _reference(kf) -> Reference:
     return Reference(image, kf.intrinsics.K(), c2w_cv_from_gl(kf.c2w_gl), np.load(kf.gt_depth_path))
 
 
-def evaluate(world: Path, name: str) -> dict:
-    matcher = make_matcher(name, **MATCHER_KWARGS.get(name, {}))
+def evaluate(world: Path, name: str, device: str = "cpu") -> dict:
+    matcher = make_matcher(name, **_matcher_kwargs(name, device))
     t_err, r_err, inliers, ms = [], [], [], []
     folders = [world] if (world / "transforms.json").is_file() else [e.path for e in load_map(world)]
     for folder in folders:
@@ -52,7 +57,7 @@ def evaluate(world: Path, name: str) -> dict:
     return {"matcher": name, "n": len(t), "ok": float(np.mean(np.isfinite(t))), "median_t_m": float(np.median(t)),
             "median_r_deg": float(np.median(r)), "recall_2m_10deg": float(np.mean((t < 2) & (r < 10))),
             "recall_0.25m_2deg": float(np.mean((t < 0.25) & (r < 2))), "median_inliers": statistics.median(inliers),
-            "ms_median": statistics.median(ms)}  # fmt: skip
+            "ms_median": statistics.median(ms), "device": device if name != "sift" else "cpu"}  # fmt: skip
 
 
 def main() -> None:
@@ -60,8 +65,9 @@ def main() -> None:
     parser.add_argument("--world", type=Path, required=True)
     parser.add_argument("--matchers", nargs="+", default=["sift", "aliked-lightglue"])
     parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--device", default="cpu", help="where the learned matchers run (SIFT stays on the host)")
     args = parser.parse_args()
-    rows = [evaluate(args.world, m) for m in args.matchers]
+    rows = [evaluate(args.world, m, args.device) for m in args.matchers]
     table = Table(title=f"PnP from the two neighbouring keyframes, {args.world.name}")
     for col in ("matcher", "n", "ok", "median t (m)", "median R (°)", "R@2m,10°", "R@0.25m,2°", "inliers", "ms"):
         table.add_column(col, justify="right")
