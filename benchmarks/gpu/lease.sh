@@ -1,0 +1,40 @@
+#!/bin/bash
+# The GPU benchmarks as steps of device calls: `bash benchmarks/gpu/lease.sh STEP...`, from the
+# repository root on the device machine (docs/benchmarks.md, "Running the GPU benchmarks").
+#   build          gsplat's JIT build, timed; the .so goes to $OUT (save it as .gpu/gsplat_cuda.so)
+#   parity         benchmarks.raster_gpu_parity
+#   sixdgs-demo    benchmarks.sixdgs_pose on the demo module carried in .gpu6/
+#   train METHOD   benchmarks.train_timing, $STEPS (20000) steps with Table I, extra args in $SET
+#   sixdgs-s3li    the 6DGS module (default size) of the last regsplatfacto run, then its evaluation
+#   pnp            benchmarks.pnp_matchers, ALIKED + LightGlue on the GPU (.gpu/pnp_site.tar.xz)
+# Each step writes its log and JSON under $OUT. A step is given what is left of $BUDGET_S (default
+# 590 s, the call's limit less a margin), so a late step is cut short instead of the whole call.
+# LEASE_SETUP=/dev/null skips the device set-up (a dry run on a machine that has everything installed).
+set -u
+. "${LEASE_SETUP:-benchmarks/gpu/setup_site.sh}" || exit 1
+DEV=${DEV:-cuda}
+left() { echo $(( ${BUDGET_S:-590} - SECONDS - ${1:-0} )); }
+step() { local name=$1; shift; echo "== $name ($(left) s left)"; timeout "$(left)" "$@" > "$OUT/$name.log" 2>&1
+         echo "$name rc=$?"; tail -n 14 "$OUT/$name.log"; }
+last_run() { ls -t /tmp/runs/submap_010/regsplatfacto/*/config.yml 2>/dev/null | head -1; }
+
+while [ $# -gt 0 ]; do
+  case $1 in
+    build) gsplat_build_to "$OUT" || exit 1 ;;
+    parity) step parity python3 -m benchmarks.raster_gpu_parity --json "$OUT/parity.json" ;;
+    sixdgs-demo) step sixdgs_demo python3 -m benchmarks.sixdgs_pose --module .gpu6/effnet_lite0.pt --world .gpu6/world \
+                   --submap submap_000 --device "$DEV" --json "$OUT/sixdgs_demo.json" ;;
+    train) shift; step "train_$1" python3 -m benchmarks.train_timing --data /tmp/world/submap_010 --methods "$1" \
+             --steps "${STEPS:-20000}" --out /tmp/runs --partial "$OUT/partial.json" --json "$OUT/train_$1.json" ${SET:-} ;;
+    sixdgs-s3li) cfg=$(last_run); [ -n "$cfg" ] || { echo "no regsplatfacto run under /tmp/runs"; exit 1; }
+                 BUDGET_S=$(( ${BUDGET_S:-590} - 60 )) step sixdgs_train python3 -m reloc.cli.sixdgs --run "$cfg" \
+                   --device "$DEV" ${SIXDGS_ARGS:-}
+                 step sixdgs_s3li python3 -m benchmarks.sixdgs_pose --module "$(dirname "$cfg")/sixdgs/effnet_lite0.pt" \
+                   --world /tmp/world --submap submap_010 --device "$DEV" --json "$OUT/sixdgs_s3li.json" ;;
+    pnp) mkdir -p /tmp/pnpsite && tar -C /tmp/pnpsite -xJf .gpu/pnp_site.tar.xz || exit 1
+         PYTHONPATH=/tmp/pnpsite:$PYTHONPATH step pnp python3 -m benchmarks.pnp_matchers --world /tmp/world \
+           --matchers aliked-lightglue --device "$DEV" --json "$OUT/pnp_gpu.json" ;;
+    *) echo "unknown step $1"; exit 2 ;;
+  esac
+  shift
+done
