@@ -40,7 +40,8 @@ def _reference(kf) -> Reference:
 
 
 def evaluate(world: Path, name: str, device: str = "cpu") -> dict:
-    matcher = make_matcher(name, **_matcher_kwargs(name, device))
+    kwargs = _matcher_kwargs(name, device)
+    matcher = make_matcher(name, **kwargs)
     t_err, r_err, inliers, ms = [], [], [], []
     folders = [world] if (world / "transforms.json").is_file() else [e.path for e in load_map(world)]
     for folder in folders:
@@ -57,7 +58,7 @@ def evaluate(world: Path, name: str, device: str = "cpu") -> dict:
     return {"matcher": name, "n": len(t), "ok": float(np.mean(np.isfinite(t))), "median_t_m": float(np.median(t)),
             "median_r_deg": float(np.median(r)), "recall_2m_10deg": float(np.mean((t < 2) & (r < 10))),
             "recall_0.25m_2deg": float(np.mean((t < 0.25) & (r < 2))), "median_inliers": statistics.median(inliers),
-            "ms_median": statistics.median(ms), "device": device if name != "sift" else "cpu"}  # fmt: skip
+            "ms_median": statistics.median(ms), "device": kwargs.get("device", "cpu")}  # fmt: skip
 
 
 def main() -> None:

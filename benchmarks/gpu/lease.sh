@@ -13,7 +13,7 @@
 set -u
 . "${LEASE_SETUP:-benchmarks/gpu/setup_site.sh}" || exit 1
 DEV=${DEV:-cuda}
-left() { echo $(( ${BUDGET_S:-590} - SECONDS - ${1:-0} )); }
+left() { echo $(( ${BUDGET_S:-590} - SECONDS )); }
 step() { local name=$1; shift; echo "== $name ($(left) s left)"; timeout "$(left)" "$@" > "$OUT/$name.log" 2>&1
          echo "$name rc=$?"; tail -n 14 "$OUT/$name.log"; }
 last_run() { ls -t /tmp/runs/submap_010/regsplatfacto/*/config.yml 2>/dev/null | head -1; }

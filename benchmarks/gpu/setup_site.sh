@@ -3,8 +3,8 @@
 # gsplat load .gpu/gsplat_cuda.so when carried (else gsplat JIT-builds into /tmp/ext on first use:
 # ~4 min; `gsplat_build_to DIR` builds it now and copies the .so there), unpacks the bundled
 # submap .gpu/bench/submap_010 as the one-submap world /tmp/world (benchmarks/gpu/bundle.py), and
-# exports PYTHONPATH. Re-sourcing on a warm
-# machine skips what is already there. See docs/benchmarks.md, "Running the GPU benchmarks".
+# exports PYTHONPATH. Re-sourcing on a warm machine skips what is already there. See
+# docs/benchmarks.md, "Running the GPU benchmarks".
 export PYTHONUNBUFFERED=1 TORCH_EXTENSIONS_DIR=/tmp/ext
 _pip() { python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$1" "${@:2}"; }
 if [ ! -d /tmp/site/gsplat ]; then
