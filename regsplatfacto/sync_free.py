@@ -9,6 +9,8 @@ computes the same numbers as the original with fixed shapes:
   Gaussians with `torch.where`; here the same sums are masked. When depth was rendered in a pass
   of its own (`raster.render_expected_depth`), that pass's gradient is taken out of the statistic.
   It can also cap the Gaussian count (`max_gaussians`), which bounds the cost of a step.
+  Its screen-size rules measure each Gaussian's own footprint (`footprint_radius`), not gsplat's
+  radius, which includes the rasterizer's anti-aliasing blur.
 - `PSNR`: torchmetrics' `PeakSignalNoiseRatio` (as splatfacto calls it in `get_metrics_dict`)
   syncs its state at every call; here it is one tensor expression.
 """
@@ -26,13 +28,23 @@ from gsplat.strategy import DefaultStrategy
 class SyncFreeDefaultStrategy(DefaultStrategy):
     """`DefaultStrategy` whose running statistics (screen-space gradient norm, view count and the
     largest normalised 2D radius of every Gaussian) are masked sums rather than index_add over the
-    visible set. Packed rasterization keeps gsplat's own update.
+    visible set, for unpacked rasterization (`packed=False`, as regsplatfacto renders).
+
+    The radius is the Gaussian's own 3-sigma radius (`footprint_radius`), without the `eps2d` blur
+    that gsplat's `radii` include. That blur puts a floor of 2 px under every radius, and gsplat
+    splits (before `refine_scale2d_stop_iter`) every Gaussian whose radius exceeds `grow_scale2d`
+    (5 %) of the image's long side: at splatfacto's quarter resolution of a 96-px-wide image
+    (24 px), that is every Gaussian in view, at every refinement, and the count doubles each time
+    however small the Gaussians get (107 k at step 1,000, 1.3 M at step 1,400 on `tiny`).
 
     If `info` holds `depth_pass_key` (the `means2d_depth` of `raster.render_expected_depth`), the
     statistic takes that pass's retained gradient out of `means2d.grad`, so it measures the colour
     pass alone; `absgrad` needs no correction (the depth pass does not write `means2d.absgrad`)."""
 
     depth_pass_key: str = "means2d_depth"
+    eps2d: float = 0.3
+    """The blur the rasterizer adds to every 2D covariance (gsplat's and `raster.rasterization`'s
+    default, which regsplatfacto renders with); the footprint radius leaves it out."""
     max_gaussians: int = 0
     """A budget: at each refinement only the candidates with the largest mean gradient grow
     (duplicate or split) that keep the count within it; 0: no budget (gsplat's behaviour)."""
@@ -67,11 +79,9 @@ class SyncFreeDefaultStrategy(DefaultStrategy):
             state["radii"][over] = 0.0
 
     def _update_state(self, params, state: Dict[str, Any], info: Dict[str, Any], packed: bool = False):
-        depth_pass = info.get(self.depth_pass_key)
         if packed:
-            if depth_pass is not None:
-                raise NotImplementedError("a separate depth pass needs packed=False rasterization")
-            return super()._update_state(params, state, info, packed=packed)
+            raise NotImplementedError("SyncFreeDefaultStrategy takes the statistics of packed=False rasterization")
+        depth_pass = info.get(self.depth_pass_key)
         grad = info[self.key_for_gradient].absgrad if self.absgrad else info[self.key_for_gradient].grad  # [C, N, 2]
         if not self.absgrad and depth_pass is not None and depth_pass.grad is not None:
             grad = grad - depth_pass.grad  # the colour pass's share (gradients of the two passes add up)
@@ -88,9 +98,23 @@ class SyncFreeDefaultStrategy(DefaultStrategy):
                            grad[..., 1] * (info["height"] / 2.0 * info["n_cameras"]))  # fmt: skip
         state["grad2d"] += (norm * seen).sum(0)
         state["count"] += seen.sum(0)
-        if self.refine_scale2d_stop_iter > 0:  # unseen Gaussians have radius 0: no effect on the max
-            largest = radii.amax(0).to(state["radii"].dtype) / float(max(info["width"], info["height"]))
+        if self.refine_scale2d_stop_iter > 0:  # unseen Gaussians count as radius 0: no effect on the max
+            own = torch.where(seen, footprint_radius(info["conics"], self.eps2d), 0.0)
+            largest = own.amax(0).to(state["radii"].dtype) / float(max(info["width"], info["height"]))
             torch.maximum(state["radii"], largest, out=state["radii"])
+
+
+def footprint_radius(conics: torch.Tensor, eps2d: float) -> torch.Tensor:
+    """The 3-sigma radius in pixels `[...]` of 2D Gaussians whose blurred covariance `S + eps2d I`
+    has the inverse `conics [..., 3]` (upper triangle a, b, c, as gsplat returns it): 3 sqrt of the
+    largest eigenvalue of S. Adding `eps2d I` shifts both eigenvalues by `eps2d`, so this is exact;
+    it is not rounded up to whole pixels as gsplat's `radii` are. Entries whose conic is singular
+    (culled Gaussians, whose conics gsplat leaves unset) give non-finite values: mask them."""
+    a, b, c = conics.unbind(-1)
+    det = 1.0 / (a * c - b * b)  # the blurred covariance is det * [[c, -b], [-b, a]]
+    # its largest eigenvalue, in the form without cancellation between near-equal eigenvalues
+    largest = det * (0.5 * (a + c) + torch.hypot(0.5 * (a - c), b))
+    return 3.0 * torch.sqrt(torch.clamp(largest - eps2d, min=0.0))
 
 
 class PSNR(torch.nn.Module):
