@@ -99,7 +99,7 @@ class SyncFreeDefaultStrategy(DefaultStrategy):
         state["grad2d"] += (norm * seen).sum(0)
         state["count"] += seen.sum(0)
         if self.refine_scale2d_stop_iter > 0:  # unseen Gaussians count as radius 0: no effect on the max
-            own = torch.where(seen, footprint_radius(info["conics"], self.eps2d), 0.0)
+            own = torch.where(seen, footprint_radius(info["conics"].detach(), self.eps2d), 0.0)
             largest = own.amax(0).to(state["radii"].dtype) / float(max(info["width"], info["height"]))
             torch.maximum(state["radii"], largest, out=state["radii"])
 

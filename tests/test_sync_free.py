@@ -57,6 +57,7 @@ def test_screen_size_split_ignores_the_rasterizer_blur():
     n = 40
     scales = torch.cat([torch.full((n, 3), 0.001), torch.full((n, 3), 0.1)])  # at 2 m, f = 20 px: 0.01 and 1 px sigma
     means = torch.cat([0.1 * torch.rand(2 * n, 2) - 0.05, torch.full((2 * n, 1), 2.0)], dim=1)  # near the axis
+    means.requires_grad_()  # as in training: the conics carry a graph
     quats = torch.tensor([[1.0, 0.0, 0.0, 0.0]]).expand(2 * n, 4)
     K = torch.tensor([[[20.0, 0.0, 12.0], [0.0, 20.0, 9.0], [0.0, 0.0, 1.0]]])
     _, _, info = rasterization(means, quats, scales, torch.ones(2 * n), torch.rand(2 * n, 3), torch.eye(4)[None], K,
@@ -66,7 +67,7 @@ def test_screen_size_split_ignores_the_rasterizer_blur():
     for strategy, splits_sub_pixel in ((DefaultStrategy(refine_scale2d_stop_iter=4000), True),
                                        (SyncFreeDefaultStrategy(refine_scale2d_stop_iter=4000), False)):  # fmt: skip
         state = strategy.initialize_state()
-        strategy._update_state({"means": means}, state, info, packed=False)
+        strategy._update_state({"means": means.detach()}, state, info, packed=False)
         candidates = state["radii"] > strategy.grow_scale2d
         assert candidates[:n].all() if splits_sub_pixel else not candidates[:n].any()
         assert candidates[n:].all()
