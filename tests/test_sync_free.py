@@ -56,11 +56,12 @@ def test_screen_size_split_ignores_the_rasterizer_blur():
 
     n = 40
     scales = torch.cat([torch.full((n, 3), 0.001), torch.full((n, 3), 0.1)])  # at 2 m, f = 20 px: 0.01 and 1 px sigma
-    means = torch.cat([0.1 * torch.rand(2 * n, 2) - 0.05, torch.full((2 * n, 1), 2.0)], dim=1)  # near the axis
+    g = torch.Generator().manual_seed(3)
+    means = torch.cat([0.1 * torch.rand(2 * n, 2, generator=g) - 0.05, torch.full((2 * n, 1), 2.0)], dim=1)  # near the axis
     means.requires_grad_()  # as in training: the conics carry a graph
     quats = torch.tensor([[1.0, 0.0, 0.0, 0.0]]).expand(2 * n, 4)
     K = torch.tensor([[[20.0, 0.0, 12.0], [0.0, 20.0, 9.0], [0.0, 0.0, 1.0]]])
-    _, _, info = rasterization(means, quats, scales, torch.ones(2 * n), torch.rand(2 * n, 3), torch.eye(4)[None], K,
+    _, _, info = rasterization(means, quats, scales, torch.ones(2 * n), torch.rand(2 * n, 3, generator=g), torch.eye(4)[None], K,
                                24, 18, packed=False, backend="torch")  # fmt: skip
     info["means2d"].grad = torch.zeros_like(info["means2d"])
     assert (info["radii"] > 0).all()
