@@ -6,17 +6,21 @@
 #   sixdgs-demo    benchmarks.sixdgs_pose on the demo module carried in .gpu6/
 #   train METHOD   benchmarks.train_timing, $STEPS (20000) steps with Table I, extra args in $SET
 #   sixdgs-s3li    the 6DGS module (default size) of the last regsplatfacto run, then its evaluation
+#                  (on submap_010 every relevant query is a reverse or crossing pass: time it there, but
+#                  measure accuracy with SUBMAP=submap_018, which has same-direction queries)
 #   pnp            benchmarks.pnp_matchers, ALIKED + LightGlue on the GPU (.gpu/pnp_site.tar.xz)
 # Each step writes its log and JSON under $OUT. A step is given what is left of $BUDGET_S (default
 # 590 s, the call's limit less a margin), so a late step is cut short instead of the whole call.
+# SUBMAP (default submap_010) picks the bundle under .gpu/bench/ that setup_site.sh unpacks as /tmp/world.
 # LEASE_SETUP=/dev/null skips the device set-up (a dry run on a machine that has everything installed).
 set -u
+export SUBMAP=${SUBMAP:-submap_010}
 . "${LEASE_SETUP:-benchmarks/gpu/setup_site.sh}" || exit 1
 DEV=${DEV:-cuda}
 left() { echo $(( ${BUDGET_S:-590} - SECONDS )); }
 step() { local name=$1; shift; echo "== $name ($(left) s left)"; timeout "$(left)" "$@" > "$OUT/$name.log" 2>&1
          echo "$name rc=$?"; tail -n 14 "$OUT/$name.log"; }
-last_run() { ls -t /tmp/runs/submap_010/regsplatfacto/*/config.yml 2>/dev/null | head -1; }
+last_run() { ls -t /tmp/runs/$SUBMAP/regsplatfacto/*/config.yml 2>/dev/null | head -1; }
 
 while [ $# -gt 0 ]; do
   case $1 in
@@ -24,13 +28,13 @@ while [ $# -gt 0 ]; do
     parity) step parity python3 -m benchmarks.raster_gpu_parity --json "$OUT/parity.json" ;;
     sixdgs-demo) step sixdgs_demo python3 -m benchmarks.sixdgs_pose --module .gpu6/effnet_lite0.pt --world .gpu6/world \
                    --submap submap_000 --device "$DEV" --json "$OUT/sixdgs_demo.json" ;;
-    train) shift; step "train_$1" python3 -m benchmarks.train_timing --data /tmp/world/submap_010 --methods "$1" \
+    train) shift; step "train_$1" python3 -m benchmarks.train_timing --data /tmp/world/$SUBMAP --methods "$1" \
              --steps "${STEPS:-20000}" --out /tmp/runs --partial "$OUT/partial.json" --json "$OUT/train_$1.json" ${SET:-} ;;
     sixdgs-s3li) cfg=$(last_run); [ -n "$cfg" ] || { echo "no regsplatfacto run under /tmp/runs"; exit 1; }
                  BUDGET_S=$(( ${BUDGET_S:-590} - 60 )) step sixdgs_train python3 -m reloc.cli.sixdgs --run "$cfg" \
                    --device "$DEV" ${SIXDGS_ARGS:-}
                  step sixdgs_s3li python3 -m benchmarks.sixdgs_pose --module "$(dirname "$cfg")/sixdgs/effnet_lite0.pt" \
-                   --world /tmp/world --submap submap_010 --device "$DEV" --json "$OUT/sixdgs_s3li.json" ;;
+                   --world /tmp/world --submap $SUBMAP --device "$DEV" --json "$OUT/sixdgs_s3li.json" ;;
     pnp) mkdir -p /tmp/pnpsite && tar -C /tmp/pnpsite -xJf .gpu/pnp_site.tar.xz || exit 1
          PYTHONPATH=/tmp/pnpsite:$PYTHONPATH step pnp python3 -m benchmarks.pnp_matchers --world /tmp/world \
            --matchers aliked-lightglue --device "$DEV" --json "$OUT/pnp_gpu.json" ;;

@@ -2,7 +2,7 @@
 # Installs the carried wheels (.whl/ -> /tmp/site, and .gpu6/whl/ -> /tmp/site6 when carried), makes
 # gsplat load .gpu/gsplat_cuda.so when carried (else gsplat JIT-builds into /tmp/ext on first use:
 # ~4 min; `gsplat_build_to DIR` builds it now and copies the .so there), unpacks the bundled
-# submap .gpu/bench/submap_010 as the one-submap world /tmp/world (benchmarks/gpu/bundle.py), and
+# submap .gpu/bench/$SUBMAP (default submap_010) as the one-submap world /tmp/world (benchmarks/gpu/bundle.py), and
 # exports PYTHONPATH. Re-sourcing on a warm machine skips what is already there. See
 # docs/benchmarks.md, "Running the GPU benchmarks".
 export PYTHONUNBUFFERED=1 TORCH_EXTENSIONS_DIR=/tmp/ext
@@ -17,8 +17,9 @@ export PYTHONPATH=/tmp/site6:/tmp/site:$PWD
 if [ -f .gpu/gsplat_cuda.so ]; then
   python3 benchmarks/gpu/prebuilt_gsplat.py /tmp/site .gpu/gsplat_cuda.so || return 1
 fi
-if [ -d .gpu/bench/submap_010 ] && [ ! -f /tmp/world/map.json ]; then
-  python3 -m benchmarks.gpu.bundle unpack .gpu/bench/submap_010 /tmp/world >/dev/null || return 1
+if [ -d ".gpu/bench/${SUBMAP:=submap_010}" ] && [ ! -d "/tmp/world/$SUBMAP" ]; then
+  rm -rf /tmp/world  # a one-submap world: a warm machine may hold another bundle's
+  python3 -m benchmarks.gpu.bundle unpack ".gpu/bench/$SUBMAP" /tmp/world >/dev/null || return 1
 fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 [ -f .gpu/commit.txt ] && echo "code: $(cat .gpu/commit.txt)"
