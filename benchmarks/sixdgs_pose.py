@@ -49,9 +49,16 @@ def evaluate(module: Path, world: Path, submap: str, device: str) -> dict:
     }
     out = {"module": str(module), "submap": submap, "device": device, "rays": int(model.ray_origins.shape[0]),
            "config": model.cfg.to_dict(), "sets": {}}  # fmt: skip
+    centres = views.c2w_cv.double().numpy()[:, :3, 3]
+    # How far a camera centre lies from the nearest keyframe's: a solve that falls back onto the
+    # training trajectory shows as an estimate near it for a query far from it.
+    def to_keyframes(c: np.ndarray) -> float:
+        return float(np.linalg.norm(centres - c, axis=1).min())
+
     estimate_pose(model, backbone(sets["keyframes"][0][1][None]), torch.tensor(sets["keyframes"][0][2]))  # warm-up
     for name, items in sets.items():
-        rows = {m: {"t_err_m": [], "r_err_deg": [], "ok": [], "confidence": [], "ms": []} for m in ("paper", "improved")}
+        rows = {m: {"t_err_m": [], "r_err_deg": [], "ok": [], "confidence": [], "ms": [], "est_to_keyframes_m": []}
+                for m in ("paper", "improved")}  # fmt: skip
         backbone_ms = []
         for _, img, K, gt in items:
             _sync(device)
@@ -68,7 +75,9 @@ def evaluate(module: Path, world: Path, submap: str, device: str) -> dict:
                 r["confidence"].append(est.confidence)
                 r["t_err_m"].append(float(np.linalg.norm(est.c2w_cv[:3, 3] - gt[:3, 3])) if est.ok else float("inf"))
                 r["r_err_deg"].append(float(rotation_angle_deg(est.c2w_cv[:3, :3], gt[:3, :3])) if est.ok else 180.0)
-        summary = {"n": len(items), "backbone_ms_median": statistics.median(backbone_ms) if items else None}
+                r["est_to_keyframes_m"].append(to_keyframes(est.c2w_cv[:3, 3]) if est.ok else None)
+        summary = {"n": len(items), "backbone_ms_median": statistics.median(backbone_ms) if items else None,
+                   "gt_to_keyframes_m": [to_keyframes(gt[:3, 3]) for *_, gt in items]}  # fmt: skip
         for mode, r in rows.items():
             t, ang = np.array(r["t_err_m"]), np.array(r["r_err_deg"])
             summary[mode] = {
