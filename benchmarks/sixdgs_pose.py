@@ -40,16 +40,17 @@ def evaluate(module: Path, world: Path, submap: str, device: str) -> dict:
     entry = {e.name: e for e in load_map(world)}[submap]
     views = views_from_submap(entry.path)
     T_sub_world = invert_rigid(entry.T_world_submap)
+    keyframe_c2w = views.c2w_cv.double().numpy()
     sets = {
         "keyframes": [(n, img, views.K.numpy(), c2w) for n, img, c2w in
-                      zip(views.names, views.images, views.c2w_cv.double().numpy())],  # fmt: skip
+                      zip(views.names, views.images, keyframe_c2w)],  # fmt: skip
         "queries": [(q.name, np.asarray(Image.open(q.image_path).convert("RGB")), q.intrinsics.K(),
                      c2w_cv_from_gl(T_sub_world @ q.c2w_gl_world))
                     for q in load_queries(world) if submap in q.relevant_submaps],  # fmt: skip
     }
     out = {"module": str(module), "submap": submap, "device": device, "rays": int(model.ray_origins.shape[0]),
            "config": model.cfg.to_dict(), "sets": {}}  # fmt: skip
-    centres = views.c2w_cv.double().numpy()[:, :3, 3]
+    centres = keyframe_c2w[:, :3, 3]
     # How far a camera centre lies from the nearest keyframe's: a solve that falls back onto the
     # training trajectory shows as an estimate near it for a query far from it.
     def to_keyframes(c: np.ndarray) -> float:
