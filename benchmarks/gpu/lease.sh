@@ -6,6 +6,7 @@
 #   sixdgs-demo    benchmarks.sixdgs_pose on the demo module carried in .gpu6/
 #   train METHOD   benchmarks.train_timing, $STEPS (20000) steps with Table I, extra args in $SET
 #   sixdgs-s3li    the 6DGS module (default size) of the last regsplatfacto run, then its evaluation
+#                  (needs the EfficientNet-Lite0 wheel: carry .gpu6, or .gpu6/whl alone)
 #                  (on submap_010 every relevant query is a reverse or crossing pass: time it there, but
 #                  measure accuracy with SUBMAP=submap_018, which has same-direction queries)
 #   pnp            benchmarks.pnp_matchers, ALIKED + LightGlue on the GPU (.gpu/pnp_site.tar.xz)
@@ -18,8 +19,9 @@ export SUBMAP=${SUBMAP:-submap_010}
 . "${LEASE_SETUP:-benchmarks/gpu/setup_site.sh}" || exit 1
 DEV=${DEV:-cuda}
 left() { echo $(( ${BUDGET_S:-590} - SECONDS )); }
-step() { local name=$1; shift; echo "== $name ($(left) s left)"; timeout "$(left)" "$@" > "$OUT/$name.log" 2>&1
-         echo "$name rc=$?"; tail -n 14 "$OUT/$name.log"; }
+step() { local name=$1; shift; echo "== $name ($(left) s left)"
+         [ "$(left)" -gt 0 ] || { echo "$name skipped: no time left"; return; }
+         timeout "$(left)" "$@" > "$OUT/$name.log" 2>&1; echo "$name rc=$?"; tail -n 14 "$OUT/$name.log"; }
 last_run() { ls -t /tmp/runs/$SUBMAP/regsplatfacto/*/config.yml 2>/dev/null | head -1; }
 
 while [ $# -gt 0 ]; do

@@ -14,6 +14,10 @@ if [ -d .gpu6/whl ] && [ ! -e /tmp/site6/.done ]; then
   _pip /tmp/site6 .gpu6/whl/*.whl && touch /tmp/site6/.done || return 1
 fi
 export PYTHONPATH=/tmp/site6:/tmp/site:$PWD
+# The plugin is on PYTHONPATH, not installed, so nerfstudio's entry points cannot find it: name it
+# for eval_setup (reloc-6dgs, reloc-recon); train_timing registers it itself.
+export NERFSTUDIO_METHOD_CONFIGS="regsplatfacto=regsplatfacto.method_configs:regsplatfacto"
+export NERFSTUDIO_DATAPARSER_CONFIGS="metric-submap=regsplatfacto.dataparser_spec:metric_submap"
 if [ -f .gpu/gsplat_cuda.so ]; then
   python3 benchmarks/gpu/prebuilt_gsplat.py /tmp/site .gpu/gsplat_cuda.so || return 1
 fi

@@ -11,7 +11,9 @@ Supervision (paper Sec. 4.4; `/work/shared/research/6dgs.md` §2), per keyframe 
 - correspondence loss (ours; what the `improved` rotation needs): for every ray whose Gaussian
   the keyframe sees, the cross-entropy of the patch where the Gaussian projects under the match
   attention's softmax over patches, weighted by 0.2 + delta.
-The frozen backbone runs once per keyframe (features cached). AdamW; checkpoints every
+With `TrainConfig.novel.count > 0` (off by default), views rendered from the Gaussians away from
+the trajectory (`novel_views`) join the keyframes: in the ray set, the targets and the batches.
+The frozen backbone runs once per view (features cached). AdamW; checkpoints every
 `save_every` steps hold the model, the optimiser and the step, so an interrupted run resumes.
 """
 
@@ -19,13 +21,14 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal, NamedTuple, Optional
 
 import numpy as np
 import torch
 from PIL import Image
+from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from torch import Tensor
 
@@ -33,6 +36,7 @@ from regsplatfacto.data.submap import load_submap
 from regsplatfacto.geometry import c2w_cv_from_gl, w2c_cv_from_c2w_cv
 from regsplatfacto.losses import project
 from reloc.pose.backbone import Backbone, PatchFeatures
+from reloc.pose.novel_views import NovelViewConfig, render_novel_views
 from reloc.pose.rays import RayConfig, RaySet, cast_rays
 from reloc.pose.scene import GaussianScene
 from reloc.pose.sixdgs import SixDGS, SixDGSConfig
@@ -55,9 +59,16 @@ class TrainConfig:
     correspondence_weight: float = 0.5
     save_every: int = 250
     seed: int = 0
+    novel: NovelViewConfig = field(default_factory=NovelViewConfig)
+    """Views rendered from the Gaussians away from the trajectory, added to the keyframes."""
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TrainConfig:
+        """The config saved in a checkpoint; settings added since it was written take their defaults."""
+        return cls(**{**d, "novel": NovelViewConfig(**d.get("novel", {}))})
 
 
 class TrainingViews(NamedTuple):
@@ -182,6 +193,25 @@ def load_sixdgs(path: Path, device: str = "cpu") -> SixDGS:
     return _model_from_state(ckpt, device).eval()
 
 
+def _with_novel_views(scene: GaussianScene, views: TrainingViews, extent: float, cfg: NovelViewConfig, device: str,
+                      progress: bool) -> tuple[TrainingViews, dict]:  # fmt: skip
+    """The keyframes and `cfg.count` views rendered away from them (named `novel_0000`, ...), and
+    a record of how many were rendered of how many poses drawn."""
+    record = {"wanted": cfg.count, "rendered": 0, "poses_drawn": 0}
+    if cfg.count <= 0:
+        return views, record
+    H, W = views.images.shape[1:3]
+    images, c2w, tries = render_novel_views(scene, views.c2w_cv, views.K, W, H, extent, cfg, device)
+    record.update(rendered=len(images), poses_drawn=tries)
+    if progress or len(images) < cfg.count:
+        short = "; the rest failed the coverage tests" if len(images) < cfg.count else ""
+        Console().print(f"6DGS: {len(images)} of {cfg.count} views rendered away from the keyframes "
+                        f"({tries} poses drawn{short})")  # fmt: skip
+    names = views.names + [f"novel_{i:04d}" for i in range(len(images))]
+    views = TrainingViews(np.concatenate([views.images, images]), views.K, torch.cat([views.c2w_cv, c2w]), names)
+    return views, record
+
+
 def train_sixdgs(scene: GaussianScene, views: TrainingViews, backbone: Backbone, out: Path,
                  cfg: SixDGSConfig = SixDGSConfig(), tcfg: TrainConfig = TrainConfig(), device: str = "cpu",
                  source: Optional[dict] = None, progress: bool = True) -> SixDGS:  # fmt: skip
@@ -196,12 +226,16 @@ def train_sixdgs(scene: GaussianScene, views: TrainingViews, backbone: Backbone,
     ckpt = None
     if out.is_file():
         ckpt = torch.load(out, map_location="cpu", weights_only=False)
-        if ckpt.get("format") != FORMAT or ckpt["config"] != cfg.to_dict() or ckpt["train"] != tcfg.to_dict():
+        same = ckpt.get("format") == FORMAT and ckpt["config"] == cfg.to_dict()
+        if not same or TrainConfig.from_dict(ckpt["train"]) != tcfg:
             raise ValueError(f"{out}: a 6DGS checkpoint with other settings exists; delete it or choose another path")
+    if ckpt is not None and ckpt["step"] >= tcfg.steps:
+        return _model_from_state(ckpt, device).eval()
+    centre, scale, up = frame_normalisation(views.c2w_cv)
+    views, novel = _with_novel_views(scene, views, scale, tcfg.novel, device, progress)
     if ckpt is not None:
         model = _model_from_state(ckpt, device)
     else:
-        centre, scale, up = frame_normalisation(views.c2w_cv)
         rays = cast_rays(scene, views.c2w_cv, views.K, views.images.shape[2], views.images.shape[1], cfg.rays)
         model = SixDGS(cfg, backbone.dim, rays, centre, scale, up).to(device)
     params = [p for p in model.parameters() if p.requires_grad]
@@ -210,15 +244,13 @@ def train_sixdgs(scene: GaussianScene, views: TrainingViews, backbone: Backbone,
     if ckpt is not None:
         opt.load_state_dict(ckpt["optimizer"])
         step, history = ckpt["step"], ckpt["history"]
-    if step >= tcfg.steps:
-        return model.eval()
 
     feats = _extract(backbone, views.images)
     rays_cpu = model.rays.to("cpu")
     targets = ray_targets(rays_cpu, views, feats.grid, tcfg.target_width * float(model.scale))
     targets = Targets(*(t.to(device) for t in targets))
     tokens = feats.features.to(device)
-    source = source or {}
+    source = {**(source or {}), "novel_views": novel}
     model.train()
     columns = [TextColumn("6DGS {task.fields[name]}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                TextColumn("loss {task.fields[loss]}"), TimeElapsedColumn(), TimeRemainingColumn()]  # fmt: skip
