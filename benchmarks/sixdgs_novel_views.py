@@ -11,7 +11,6 @@ evaluation. Count 0 is the keyframes-only module (the paper's training).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 from pathlib import Path
 
@@ -64,7 +63,7 @@ def main() -> None:
         module = args.out / f"novel_{count}.pt"
         train_sixdgs(scene, views, backbone, module, cfg, tcfg, args.device,
                      source={"run_config": str(Path(args.run).resolve()), "checkpoint_step": step})  # fmt: skip
-        results[count] = {"train": dataclasses.asdict(tcfg), **evaluate(module, args.world, args.submap, args.device)}
+        results[count] = {"train": tcfg.to_dict(), **evaluate(module, args.world, args.submap, args.device)}
     (args.out / "summary.json").write_text(json.dumps(results, indent=1))
 
     table = Table(title=f"6DGS on {args.submap}: keyframes only vs with rendered views ({args.device})")
