@@ -9,7 +9,8 @@ from PIL import Image
 from regsplatfacto.data.submap import load_submap
 from regsplatfacto.geometry import c2w_cv_from_gl, project_points, rigid, rotation_angle_deg, yaw_pitch_roll_matrix
 from reloc.pose.features import CachingMatcher, SiftMatcher, make_matcher
-from reloc.pose.pnp import PnPConfig, Reference, estimate_pose_pnp, lift_keypoints, ransac_iterations, solve_pnp
+from reloc.pose.pnp import (PnPConfig, Reference, estimate_pose_pnp, lift_keypoints, refine_pnp, reprojection_errors,
+                            solve_pnp)  # fmt: skip
 
 W, H = 160, 120
 K = np.array([[150.0, 0.0, W / 2], [0.0, 150.0, H / 2], [0.0, 0.0, 1.0]])  # pixel centres at +0.5
@@ -74,12 +75,31 @@ def test_solve_pnp_exact_correspondences_with_30_percent_outliers(solver):
     assert res.inliers[n_out:].all()  # every true match is an inlier
 
 
-def test_ransac_iterations():
-    # log(1 - 0.99) / log(1 - 0.5^4) = 71.4; one sample when every correspondence is an inlier
-    assert ransac_iterations(0.5, 0.99, 4) == 72
-    assert ransac_iterations(0.3, 0.999, 4) == 850 and ransac_iterations(1.0, 0.999, 5) == 1
-    with pytest.raises(ValueError):
-        ransac_iterations(0.0, 0.99, 4)
+def test_refine_pnp_from_a_perturbed_start():
+    """Started 0.3 m and 2 degrees off, the LM refinement on re-selected inliers lands on the true pose
+    through 30 % outliers and 0.3 px noise; started far off, it fails and says why."""
+    c2w = _pose()
+    rng = np.random.default_rng(2)
+    cam = np.stack([rng.uniform(-8, 8, 300), rng.uniform(-5, 5, 300), rng.uniform(4, 30, 300)], 1)
+    pts = cam @ c2w[:3, :3].T + c2w[:3, 3]
+    inside, u, v, _ = project_points(pts, c2w, K, W, H)
+    pts, pix = pts[inside], np.stack([u, v], 1)[inside] + rng.normal(0, 0.3, (int(inside.sum()), 2))
+    n_out = int(0.3 * len(pix))
+    pix[:n_out] = rng.uniform([0, 0], [W, H], (n_out, 2))
+    np.testing.assert_array_less(reprojection_errors(pts[n_out:], pix[n_out:], K, c2w), 2.0)
+    start = rigid(yaw_pitch_roll_matrix(np.radians(2.0), np.radians(-1.0), 0.0) @ c2w[:3, :3],
+                  c2w[:3, 3] + np.array([0.2, -0.2, 0.1]))  # fmt: skip
+    res = refine_pnp(pts, pix, K, start, reprojection_px=1.5)
+    assert res.ok, res.failure
+    assert np.linalg.norm(res.c2w_cv[:3, 3] - c2w[:3, 3]) < 0.02
+    assert rotation_angle_deg(res.c2w_cv[:3, :3], c2w[:3, :3]) < 0.1
+    truth = reprojection_errors(pts, pix, K, c2w) < 1.5
+    assert (res.inliers == truth).mean() > 0.98 and res.num_inliers == int(res.inliers.sum())
+    # a start looking the other way sees no point in front of it
+    away = rigid(yaw_pitch_roll_matrix(np.pi, 0.0, 0.0) @ c2w[:3, :3], c2w[:3, 3])
+    bad = refine_pnp(pts, pix, K, away, reprojection_px=1.5)
+    assert not bad.ok and "too few inliers around the start" in bad.failure
+    assert np.isinf(reprojection_errors(pts, pix, K, away)).mean() > 0.9
 
 
 def _reference(kf) -> Reference:

@@ -20,6 +20,7 @@ from reloc.pose import (
     ellicell_rays,
     frustum_view_counts,
     kabsch_rotation,
+    line_distances,
     lines_condition,
     robust_centre_from_lines,
     rotation_from_correspondences,
@@ -169,130 +170,149 @@ def test_select_casting_gaussians_and_view_counts():
         select_casting_gaussians(opac, scales, views, means=means, min_views=5)
 
 
-def _noisy_lines(c, M, sigma, gen):
-    d = torch.nn.functional.normalize(torch.randn(M, 3, generator=gen, dtype=D), dim=-1)
-    t = 5 + 45 * torch.rand(M, 1, generator=gen, dtype=D)
-    o = c + sigma * torch.randn(M, 3, generator=gen, dtype=D) + t * d
+def _unit(v):
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def _noisy_lines(c, M, sigma, rng):
+    d = _unit(rng.normal(size=(M, 3)))
+    t = 5 + 45 * rng.random((M, 1))
+    o = c + sigma * rng.normal(size=(M, 3)) + t * d
     return o, d
 
 
 def test_centre_from_noisy_weighted_lines():
-    gen = torch.Generator().manual_seed(3)
-    c = torch.tensor([3.0, -2.0, 10.0], dtype=D)
+    rng = np.random.default_rng(3)
+    c = np.array([3.0, -2.0, 10.0])
     sigma, M = 0.05, 300
-    o, d = _noisy_lines(c, M, sigma, gen)
+    o, d = _noisy_lines(c, M, sigma, rng)
     # ĉ - c ~ N(0, sigma^2 A^-1) with A = sum (I - d d^T): a 5-sigma bound on the error norm
-    A = M * torch.eye(3, dtype=D) - d.T @ d
-    bound = 5 * sigma * math.sqrt(float(torch.linalg.inv(A).trace()))
-    err = float((centre_from_lines(o, d) - c).norm())
+    A = M * np.eye(3) - d.T @ d
+    bound = 5 * sigma * math.sqrt(float(np.trace(np.linalg.inv(A))))
+    err = float(np.linalg.norm(centre_from_lines(o, d) - c))
     assert err < bound
     # planted outliers: 40 % of lines miss c by 2-5 m; confidences down-weight them
     n_out = 200
-    od, dd = _noisy_lines(c, n_out, 0.0, gen)
-    miss = torch.nn.functional.normalize(torch.cross(dd, torch.randn(n_out, 3, generator=gen, dtype=D), dim=-1), dim=-1)
-    od = od + (2 + 3 * torch.rand(n_out, 1, generator=gen, dtype=D)) * miss
-    oo, do = torch.cat([o, od]), torch.cat([d, dd])
-    w = torch.cat([torch.ones(M, dtype=D), torch.full((n_out,), 0.01, dtype=D)])
-    err_u = float((centre_from_lines(oo, do) - c).norm())
-    err_w = float((centre_from_lines(oo, do, w) - c).norm())
+    od, dd = _noisy_lines(c, n_out, 0.0, rng)
+    miss = _unit(np.cross(dd, rng.normal(size=(n_out, 3))))
+    od = od + (2 + 3 * rng.random((n_out, 1))) * miss
+    oo, do = np.concatenate([o, od]), np.concatenate([d, dd])
+    w = np.concatenate([np.ones(M), np.full(n_out, 0.01)])
+    err_u = float(np.linalg.norm(centre_from_lines(oo, do) - c))
+    err_w = float(np.linalg.norm(centre_from_lines(oo, do, w) - c))
     assert err_w < err_u / 5 and err_w < bound + 0.1
     # robust IRLS without any prior weights rejects the outliers
     rob = robust_centre_from_lines(oo, do, threshold=3 * sigma)
-    assert float((rob.centre - c).norm()) < bound
-    truth = torch.cat([torch.ones(M, dtype=torch.bool), torch.zeros(n_out, dtype=torch.bool)])
-    assert (rob.inliers[:M]).float().mean() > 0.97 and not bool(rob.inliers[M:].any())
-    assert torch.equal(rob.inliers[M:], truth[M:])
-    assert rob.inlier_fraction == pytest.approx(float(rob.inliers.double().mean()))
+    assert float(np.linalg.norm(rob.centre - c)) < bound
+    assert rob.inliers[:M].mean() > 0.97 and not rob.inliers[M:].any()
+    assert rob.inlier_fraction == pytest.approx(float(rob.inliers.mean()))
+    # its distances (quadratic forms, expanded) are the plain perpendicular distances
+    np.testing.assert_allclose(rob.distances, line_distances(oo, do, rob.centre), rtol=1e-7, atol=1e-9)
     # batched: two problems at once
-    cb = centre_from_lines(torch.stack([o, o + 1]), torch.stack([d, d]))
-    torch.testing.assert_close(cb[1] - cb[0], torch.ones(3, dtype=D))
+    cb = centre_from_lines(np.stack([o, o + 1]), np.stack([d, d]))
+    np.testing.assert_allclose(cb[1] - cb[0], np.ones(3), rtol=0, atol=1e-9)
+    # far from the origin (a submap kilometres out) the answer moves with the lines
+    far = robust_centre_from_lines(oo + 5000.0, do, threshold=3 * sigma)
+    np.testing.assert_allclose(far.centre - 5000.0, rob.centre, rtol=0, atol=1e-6)
 
 
 def test_centre_degenerate_lines():
-    gen = torch.Generator().manual_seed(4)
-    o = torch.randn(20, 3, generator=gen, dtype=D)
-    d = torch.tensor([[0.0, 0.0, 1.0]], dtype=D).expand(20, 3)
+    rng = np.random.default_rng(4)
+    o = rng.normal(size=(20, 3))
+    d = np.broadcast_to(np.array([[0.0, 0.0, 1.0]]), (20, 3))
     with pytest.raises(DegenerateLinesError) as ei:
         centre_from_lines(o, d)
     assert ei.value.condition < 1e-6
     assert float(lines_condition(d)) < 1e-12
     with pytest.raises(DegenerateLinesError):  # all weights zero
-        centre_from_lines(o, torch.randn(20, 3, generator=gen, dtype=D), torch.zeros(20, dtype=D))
-    out = centre_from_lines(torch.stack([o, o]), torch.stack([d, torch.randn(20, 3, generator=gen, dtype=D)]),
-                            on_degenerate="nan")  # fmt: skip
-    assert bool(torch.isnan(out[0]).all()) and bool(torch.isfinite(out[1]).all())
+        centre_from_lines(o, rng.normal(size=(20, 3)), np.zeros(20))
+    with pytest.raises(DegenerateLinesError):  # the robust solve refuses them too
+        robust_centre_from_lines(o, d, threshold=0.1)
+    out = centre_from_lines(np.stack([o, o]), np.stack([d, rng.normal(size=(20, 3))]), on_degenerate="nan")
+    assert np.isnan(out[0]).all() and np.isfinite(out[1]).all()
     # the criterion is scale-free: metre-scale and kilometre-scale origins give the same answer
-    d2 = torch.nn.functional.normalize(d + 1e-4 * torch.randn(20, 3, generator=gen, dtype=D), dim=-1)
+    d2 = _unit(d + 1e-4 * rng.normal(size=(20, 3)))
     for scale in (1.0, 1000.0):
         with pytest.raises(DegenerateLinesError):
             centre_from_lines(scale * o, d2, min_condition=1e-6)
         centre_from_lines(scale * o, d2, min_condition=1e-12)
 
 
-def _camera_problem(M, out_frac, gen, px_sigma=0.3):
-    R = torch.tensor(Rotation.random(random_state=7).as_matrix(), dtype=D)  # c2w
-    c = torch.tensor([1.0, 2.0, -3.0], dtype=D)
-    K = torch.tensor([[600.0, 0, 320], [0, 610.0, 240], [0, 0, 1]], dtype=D)
+def _camera_problem(M, out_frac, rng, px_sigma=0.3):
+    R = Rotation.random(random_state=7).as_matrix()  # c2w
+    c = np.array([1.0, 2.0, -3.0])
+    K = np.array([[600.0, 0, 320], [0, 610.0, 240], [0, 0, 1]])
     W, H = 640, 480
-    px = torch.rand(M, 2, generator=gen, dtype=D) * torch.tensor([W, H], dtype=D)
-    depth = 5 + 35 * torch.rand(M, 1, generator=gen, dtype=D)
-    ray = torch.cat([px, torch.ones(M, 1, dtype=D)], -1) @ torch.linalg.inv(K).T
+    px = rng.random((M, 2)) * [W, H]
+    depth = 5 + 35 * rng.random((M, 1))
+    ray = np.concatenate([px, np.ones((M, 1))], -1) @ np.linalg.inv(K).T
     X = c + depth * (ray @ R.T)  # world points seen at px (z-depth = depth)
-    obs = px + px_sigma * torch.randn(M, 2, generator=gen, dtype=D)
+    obs = px + px_sigma * rng.normal(size=(M, 2))
     n_out = int(round(out_frac * M))
-    obs[:n_out] = torch.rand(n_out, 2, generator=gen, dtype=D) * torch.tensor([W, H], dtype=D)
+    obs[:n_out] = rng.random((n_out, 2)) * [W, H]
     return R, c, K, X, obs, n_out
 
 
 def _rot_err_deg(Ra, Rb):
-    cos = ((Ra.T @ Rb).trace() - 1) / 2
+    cos = (np.trace(Ra.T @ Rb) - 1) / 2
     return math.degrees(math.acos(max(-1.0, min(1.0, float(cos)))))
 
 
 def test_rotation_with_outliers():
-    gen = torch.Generator().manual_seed(5)
-    R, c, K, X, obs, n_out = _camera_problem(200, 0.35, gen)
+    rng = np.random.default_rng(5)
+    R, c, K, X, obs, n_out = _camera_problem(200, 0.35, rng)
     sol = rotation_from_correspondences(c, X, obs, K, threshold_deg=2.0)
     assert _rot_err_deg(sol.rotation, R) < 0.5
     # inliers = exactly the matches whose true angular residual is under the threshold
-    homog = torch.cat([obs, torch.ones(len(obs), 1, dtype=D)], -1)
-    b = torch.nn.functional.normalize(homog @ torch.linalg.inv(K).T, dim=-1)
-    w = torch.nn.functional.normalize(X - c, dim=-1)
-    true_ang = torch.rad2deg(torch.acos(((b @ R.T) * w).sum(-1).clamp(-1, 1)))
-    assert torch.equal(sol.inliers, true_ang < 2.0)
-    assert bool(sol.inliers[n_out:].all())  # every genuine match is kept
+    b = _unit(np.concatenate([obs, np.ones((len(obs), 1))], -1) @ np.linalg.inv(K).T)
+    w = _unit(X - c)
+    true_ang = np.degrees(np.arccos(np.clip(((b @ R.T) * w).sum(-1), -1, 1)))
+    np.testing.assert_array_equal(sol.inliers, true_ang < 2.0)
+    assert sol.inliers[n_out:].all()  # every genuine match is kept
     assert int(sol.inliers[:n_out].sum()) <= 2  # random pixels rarely land within 2 degrees
     assert sol.residual_deg < 0.1
     assert sol.inlier_fraction == pytest.approx(sol.num_inliers / 200)
     # pose assembly: the camera centre and the reprojection of the inlier points
     c2w = c2w_from_rotation_centre(sol.rotation, c)
-    assert torch.equal(c2w[3], torch.tensor([0, 0, 0, 1.0], dtype=D))
-    w2c = torch.linalg.inv(c2w)
+    np.testing.assert_array_equal(c2w[3], [0, 0, 0, 1.0])
+    w2c = np.linalg.inv(c2w)
     pc = X @ w2c[:3, :3].T + w2c[:3, 3]
     uv = pc @ K.T
     uv = uv[:, :2] / uv[:, 2:]
-    assert float((uv[n_out:] - obs[n_out:]).norm(dim=-1).median()) < 1.0
+    assert float(np.median(np.linalg.norm(uv[n_out:] - obs[n_out:], axis=-1))) < 1.0
 
 
 def test_rotation_weights_and_degenerate():
-    gen = torch.Generator().manual_seed(6)
-    R, c, K, X, obs, n_out = _camera_problem(100, 0.6, gen)  # outliers are the majority ...
-    w = torch.ones(100, dtype=D)
+    rng = np.random.default_rng(6)
+    R, c, K, X, obs, n_out = _camera_problem(100, 0.6, rng)  # outliers are the majority ...
+    w = np.ones(100)
     w[:n_out] = 0.05  # ... but have low confidence
     sol = rotation_from_correspondences(c, X, obs, K, w)
     assert _rot_err_deg(sol.rotation, R) < 0.5
     with pytest.raises(DegenerateRotationError):
         rotation_from_correspondences(c, X[:1], obs[:1], K)
     with pytest.raises(DegenerateRotationError):  # all points along one bearing
-        rotation_from_correspondences(c, c + torch.tensor([[0, 0, 1.0], [0, 0, 2.0]], dtype=D),
-                                      torch.tensor([[320.0, 240.0], [320.0, 240.0]], dtype=D), K)  # fmt: skip
+        rotation_from_correspondences(c, c + np.array([[0, 0, 1.0], [0, 0, 2.0]]), np.array([[320.0, 240.0]] * 2), K)
 
 
 def test_kabsch_proper_rotation_on_planar_data():
     """Coplanar directions admit an exact reflection too; the solver must return the rotation."""
-    R = torch.tensor(Rotation.random(random_state=11).as_matrix(), dtype=D)
-    ang = torch.linspace(0, 2 * math.pi, 7, dtype=D)[:-1]
-    src = torch.stack([ang.cos(), ang.sin(), torch.zeros_like(ang)], -1)
+    R = Rotation.random(random_state=11).as_matrix()
+    ang = np.linspace(0, 2 * math.pi, 7)[:-1]
+    src = np.stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)], -1)
     R_hat = kabsch_rotation(src, src @ R.T)
-    torch.testing.assert_close(R_hat, R)
-    assert float(torch.linalg.det(R_hat)) == pytest.approx(1.0)
+    np.testing.assert_allclose(R_hat, R, rtol=0, atol=1e-12)
+    assert float(np.linalg.det(R_hat)) == pytest.approx(1.0)
+
+
+def test_pair_rotations_equal_kabsch():
+    """RANSAC's closed-form rotation of a correspondence pair is Kabsch's optimum for it."""
+    from reloc.pose.solvers import _pair_rotations
+
+    rng = np.random.default_rng(12)
+    b, t = _unit(rng.normal(size=(500, 2, 3))), _unit(rng.normal(size=(500, 2, 3)))
+    R, ok = _pair_rotations(b[:, 0], b[:, 1], t[:, 0], t[:, 1])
+    assert ok.all()
+    np.testing.assert_allclose(R, kabsch_rotation(b, t), rtol=0, atol=1e-12)
+    _, ok = _pair_rotations(b[:1, 0], b[:1, 0], t[:1, 0], t[:1, 1])  # a parallel pair fixes no rotation
+    assert not ok.any()

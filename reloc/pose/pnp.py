@@ -10,7 +10,6 @@ along the OpenCV camera's z, one value per pixel, 0 (or non-finite) = invalid.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Literal, NamedTuple, Optional, Sequence
 
@@ -87,18 +86,6 @@ def lift_keypoints(pixels: np.ndarray, depth: np.ndarray, K: np.ndarray, c2w_cv:
 
 
 SOLVER_FLAGS = {"epnp": cv2.SOLVEPNP_EPNP, "ap3p": cv2.SOLVEPNP_AP3P}
-SAMPLE_SIZE = {"epnp": 5, "ap3p": 4}  # points per RANSAC sample in OpenCV's solvePnPRansac
-
-
-def ransac_iterations(inlier_fraction: float, confidence: float, sample_size: int) -> int:
-    """Samples needed to draw at least one all-inlier sample with probability `confidence` when a
-    share `inlier_fraction` of the correspondences are inliers: log(1 - p) / log(1 - f^s)."""
-    if not (0 < inlier_fraction <= 1 and 0 < confidence < 1):
-        raise ValueError(f"need 0 < inlier_fraction <= 1 and 0 < confidence < 1, got {inlier_fraction}, {confidence}")
-    all_inliers = inlier_fraction**sample_size
-    return 1 if all_inliers >= 1 else math.ceil(math.log(1 - confidence) / math.log(1 - all_inliers))
-
-
 def _failure(reason: str, n: int, matches: list[int], corr: list[int]) -> PnPResult:
     return PnPResult(None, 0, n, matches, corr, np.zeros(n, bool), reason)
 
@@ -133,6 +120,54 @@ def solve_pnp(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, config: PnP
     # OpenCV returns world(submap)-to-camera: x_cam = R x_world + t; invert to camera-to-submap.
     w2c = rigid(cv2.Rodrigues(rvec)[0], tvec.ravel())
     return PnPResult(invert_rigid(w2c), int(inliers.sum()), n, matches, corr, inliers)
+
+
+def reprojection_errors(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, c2w_cv: np.ndarray) -> np.ndarray:
+    """Pixel distances `[N]` between `pixels [N, 2]` and the projections of `points [N, 3]` (submap
+    frame) by the camera `K`, `c2w_cv`; infinite for points not in front of the camera."""
+    w2c = invert_rigid(np.asarray(c2w_cv, np.float64))
+    pc = np.asarray(points, np.float64) @ w2c[:3, :3].T + w2c[:3, 3]
+    z = pc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = (pc @ np.asarray(K, np.float64).T)[:, :2] / z[:, None]
+        err = np.linalg.norm(uv - pixels, axis=1)
+    return np.where(z > 1e-9, err, np.inf)
+
+
+def refine_pnp(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, c2w_init: np.ndarray, reprojection_px: float,
+               min_inliers: int = 12, widen: Sequence[float] = (4.0, 2.0), max_rounds: int = 2) -> PnPResult:  # fmt: skip
+    """PnP started from a pose instead of RANSAC: Levenberg-Marquardt on the reprojection inliers.
+
+    The inliers are taken at `widen[i] x reprojection_px` for each factor in `widen` (the start
+    may be off by more than the final threshold), then at `reprojection_px` until they stop
+    changing (at most `max_rounds` times); each set is refit by OpenCV's LM from the last pose.
+    Where a good start is known (6DGS's line solution), this replaces RANSAC's hundreds of samples
+    with a few LM runs. Returns `c2w_cv None` with a `failure` when fewer than `min_inliers` remain.
+    """
+    obj = np.ascontiguousarray(points, np.float64)
+    img = np.ascontiguousarray(pixels, np.float64)
+    Kd = np.asarray(K, np.float64)
+    n = len(obj)
+    c2w = np.asarray(c2w_init, np.float64)
+    inliers = np.zeros(n, bool)
+    for i, factor in enumerate([*widen] + [1.0] * max_rounds):
+        new = reprojection_errors(obj, img, Kd, c2w) < factor * reprojection_px
+        if new.sum() < max(min_inliers, 4):
+            return PnPResult(None, int(new.sum()), n, [], [], new,
+                             f"too few inliers around the start ({int(new.sum())} < {max(min_inliers, 4)} "
+                             f"within {factor * reprojection_px:.3g} px)")  # fmt: skip
+        if i >= len(widen) and np.array_equal(new, inliers):
+            break
+        inliers = new
+        w2c = invert_rigid(c2w)
+        rvec, tvec = cv2.solvePnPRefineLM(obj[inliers], img[inliers], Kd, None, cv2.Rodrigues(w2c[:3, :3])[0],
+                                          w2c[:3, 3].reshape(3, 1).copy())  # fmt: skip
+        c2w = invert_rigid(rigid(cv2.Rodrigues(rvec)[0], tvec.ravel()))
+    inliers = reprojection_errors(obj, img, Kd, c2w) < reprojection_px
+    if inliers.sum() < min_inliers:
+        return PnPResult(None, int(inliers.sum()), n, [], [], inliers,
+                         f"too few inliers after refinement ({int(inliers.sum())} < {min_inliers})")  # fmt: skip
+    return PnPResult(c2w, int(inliers.sum()), n, [], [], inliers)
 
 
 def estimate_pose_pnp(query_image: np.ndarray, K_query: np.ndarray, references: Sequence[Reference],

@@ -15,8 +15,9 @@ The pose (`estimate_pose`) comes from the top-k rays, one per Gaussian:
 - `improved`: a robust (RANSAC + IRLS) score-weighted centre; the rotation from ray-pixel
   correspondences given the centre (RANSAC + Kabsch on bearings), each ray matched to the patch
   where its Gaussian appears (a soft argmax over patches of a second, match attention, trained by a
-  correspondence loss); then RANSAC PnP + LM on the Gaussian-patch matches of the best-scored
-  Gaussians, kept when it finds enough inliers (the line solution stays otherwise). A confidence
+  correspondence loss); then PnP on the Gaussian-patch matches of more Gaussians, refined by
+  Levenberg-Marquardt from that line pose (no RANSAC: the line pose is its start), kept when it
+  finds enough inliers near the line centre (the line solution stays otherwise). A confidence
   in [0, 1] ranks candidate submaps: the PnP inlier fraction, or the product of the centre's and
   the rotation's inlier fractions when PnP was not kept.
 
@@ -35,7 +36,7 @@ import torch
 from torch import Tensor, nn
 
 from reloc.pose.backbone import PatchFeatures
-from reloc.pose.pnp import SAMPLE_SIZE, PnPConfig, ransac_iterations, solve_pnp
+from reloc.pose.pnp import refine_pnp
 from reloc.pose.rays import RayConfig, RaySet
 from reloc.pose.solvers import (
     DegenerateLinesError,
@@ -47,9 +48,6 @@ from reloc.pose.solvers import (
 )
 
 Mode = Literal["paper", "improved"]
-PNP_CONFIDENCE = 0.999  # improved: RANSAC confidence of the PnP step
-
-
 @dataclass(frozen=True)
 class SixDGSConfig:
     backbone: str = "effnet_lite0"
@@ -74,7 +72,7 @@ class SixDGSConfig:
     pnp_top_k: int = 200
     """improved: rays (one per Gaussian, best scores) whose Gaussian-patch matches feed the PnP step."""
     pnp_threshold_patches: float = 1.0
-    """improved: RANSAC PnP inlier reprojection error, in patch widths of the query."""
+    """improved: PnP inlier reprojection error, in patch widths of the query."""
     pnp_min_inliers: int = 15
     pnp_min_inlier_fraction: float = 0.3
     pnp_max_shift: float = 0.4
@@ -247,7 +245,7 @@ def _failure(mode: str, reason: str) -> PoseEstimate:
 
 @torch.no_grad()
 def estimate_pose(model: SixDGS, patches: PatchFeatures, K: Tensor, mode: Mode = "improved",
-                  generator: Optional[torch.Generator] = None) -> PoseEstimate:  # fmt: skip
+                  generator: Optional[np.random.Generator] = None) -> PoseEstimate:  # fmt: skip
     """The pose of the one image in `patches` in `model`'s submap.
 
     Args:
@@ -267,8 +265,9 @@ def estimate_pose(model: SixDGS, patches: PatchFeatures, K: Tensor, mode: Mode =
     # One ranking serves both: the top_k solve rays are the head of the (sorted) PnP rays.
     ranked = top_rays_one_per_gaussian(scores, rays.gaussian, max(cfg.top_k, cfg.pnp_top_k if mode == "improved" else 0))
     top = ranked[: cfg.top_k]
-    # The solvers work on a few hundred rays: many small steps, faster on the host than as GPU launches.
-    o, d, w = rays.origins[top].double().cpu(), rays.directions[top].double().cpu(), scores[top].double().cpu()
+    # The solvers work on a few hundred rays: many small steps, faster in NumPy on the host than as
+    # torch ops or GPU launches.
+    o, d, w = (x[top].double().cpu().numpy() for x in (rays.origins, rays.directions, scores))
     M = logits.shape[0]
     details = {"top_score_share": float(w.sum() / M), "rays": int(len(scores)), "top_k": int(len(top))}
     try:
@@ -278,48 +277,45 @@ def estimate_pose(model: SixDGS, patches: PatchFeatures, K: Tensor, mode: Mode =
             wf = w * front
             if float(wf.sum()) <= 0:
                 return _failure(mode, "no top ray points towards the centre found")
-            z = -torch.nn.functional.normalize((wf[:, None] * d).sum(0), dim=0)
-            x = torch.linalg.cross(model.up_cv.double().cpu(), z)
-            if float(x.norm()) < 1e-6:
+            z = (wf[:, None] * d).sum(0)
+            z = -z / np.linalg.norm(z)
+            x = np.cross(model.up_cv.double().cpu().numpy(), z)
+            if float(np.linalg.norm(x)) < 1e-6:
                 return _failure(mode, "optical axis parallel to the up reference")
-            x = x / x.norm()
-            R = torch.stack([x, torch.linalg.cross(z, x), z], dim=1)  # columns: camera axes in the submap frame
+            x = x / np.linalg.norm(x)
+            R = np.stack([x, np.cross(z, x), z], axis=1)  # columns: camera axes in the submap frame
             confidence = details["top_score_share"]
         else:
             rc = robust_centre_from_lines(o, d, w, threshold=cfg.centre_threshold * float(model.scale),
                                           generator=generator)  # fmt: skip
             centre = rc.centre
             details.update(centre_inlier_fraction=rc.inlier_fraction, centre_residual_m=rc.residual)
-            pix = soft_argmax_pixels(model.match_logits(tokens, ranked)[0], patches).double().cpu()  # [len(ranked), 2]
-            means = rays.means[ranked].double().cpu()
+            pix = soft_argmax_pixels(model.match_logits(tokens, ranked)[0], patches).double().cpu().numpy()  # [len(ranked), 2]
+            means = rays.means[ranked].double().cpu().numpy()
             patch_px = float((patches.pixels[1] - patches.pixels[0]).abs().max()) if M > 1 else 1.0
-            Kh = torch.as_tensor(K).double().cpu()  # on the host, with the solvers
-            # PnP on the correspondences, accepted when it agrees with the line centre; tried first
-            # because when it is accepted the lines' rotation is not needed.
-            # A pose with fewer inliers than pnp_min_inlier_fraction is rejected anyway, so RANSAC
-            # draws only the samples that finding one at that fraction needs (AP3P: 4 points each).
-            pnp = solve_pnp(means[: cfg.pnp_top_k].numpy(), pix[: cfg.pnp_top_k].numpy(), Kh.numpy(),
-                            PnPConfig(reprojection_px=cfg.pnp_threshold_patches * patch_px,
-                                      min_inliers=cfg.pnp_min_inliers, solver="ap3p", confidence=PNP_CONFIDENCE,
-                                      iterations=ransac_iterations(cfg.pnp_min_inlier_fraction, PNP_CONFIDENCE,
-                                                                   SAMPLE_SIZE["ap3p"])))  # fmt: skip
-            frac = pnp.num_inliers / max(1, pnp.num_correspondences)
-            shift = float(np.linalg.norm(pnp.c2w_cv[:3, 3] - centre.numpy())) if pnp.ok else float("inf")
-            details.update(pnp_inliers=pnp.num_inliers, pnp_correspondences=pnp.num_correspondences, pnp_shift_m=shift)
-            if pnp.ok and frac >= cfg.pnp_min_inlier_fraction and shift <= cfg.pnp_max_shift * float(model.scale):
-                details["solver"] = "pnp"
-                return PoseEstimate(True, pnp.c2w_cv.astype(np.float64), frac, mode, details=details)
-            details["pnp_failure"] = pnp.failure or "inlier fraction or shift from the line centre out of bounds"
+            Kh = torch.as_tensor(K).double().cpu().numpy()  # on the host, with the solvers
             thr = float(np.degrees(np.arctan(cfg.rotation_threshold_patches * patch_px / float(Kh[0, 0]))))
             rot = rotation_from_correspondences(centre, means[: len(top)], pix[: len(top)], Kh, w,
                                                 threshold_deg=thr, generator=generator)  # fmt: skip
             R = rot.rotation
             confidence = rc.inlier_fraction * rot.inlier_fraction
             details.update(rotation_inlier_fraction=rot.inlier_fraction, rotation_residual_deg=rot.residual_deg,
-                           rotation_threshold_deg=thr, solver="lines")  # fmt: skip
+                           rotation_threshold_deg=thr)  # fmt: skip
+            # PnP on the matches of more Gaussians, refined from the line pose (no RANSAC: the line
+            # pose is the start), kept when it agrees with the line centre.
+            pnp = refine_pnp(means[: cfg.pnp_top_k], pix[: cfg.pnp_top_k], Kh, c2w_from_rotation_centre(R, centre),
+                             reprojection_px=cfg.pnp_threshold_patches * patch_px, min_inliers=cfg.pnp_min_inliers)  # fmt: skip
+            frac = pnp.num_inliers / max(1, pnp.num_correspondences)
+            shift = float(np.linalg.norm(pnp.c2w_cv[:3, 3] - centre)) if pnp.ok else float("inf")
+            details.update(pnp_inliers=pnp.num_inliers, pnp_correspondences=pnp.num_correspondences, pnp_shift_m=shift)
+            if pnp.ok and frac >= cfg.pnp_min_inlier_fraction and shift <= cfg.pnp_max_shift * float(model.scale):
+                details["solver"] = "pnp"
+                return PoseEstimate(True, pnp.c2w_cv, frac, mode, details=details)
+            details.update(pnp_failure=pnp.failure or "inlier fraction or shift from the line centre out of bounds",
+                           solver="lines")  # fmt: skip
     except (DegenerateLinesError, DegenerateRotationError) as err:
         return _failure(mode, str(err))
-    c2w = c2w_from_rotation_centre(R, centre).cpu().numpy().astype(np.float64)
+    c2w = c2w_from_rotation_centre(R, centre)
     if not np.all(np.isfinite(c2w)):
         return _failure(mode, "non-finite pose")
     return PoseEstimate(True, c2w, float(confidence), mode, details=details)

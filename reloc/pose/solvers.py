@@ -5,7 +5,9 @@ Frames: submap frame in metres; camera axes OpenCV (x right, y down, z forward).
 Pixels are continuous image coordinates with pixel centres at +0.5 (the centre of pixel column i
 is x = i + 0.5), the convention of the intrinsics `K`.
 
-The 3x3 algebra runs in float64 and results are cast back to the input dtype.
+NumPy, float64 throughout: a solve works on a few hundred lines or matches with many small steps,
+where a torch op's dispatch (tens of microseconds on the host, more as GPU launches) costs more
+than the arithmetic. Inputs may be any array-likes (CPU tensors included).
 """
 
 from __future__ import annotations
@@ -13,8 +15,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple, Optional
 
-import torch
-from torch import Tensor
+import numpy as np
 
 
 class DegenerateLinesError(ValueError):
@@ -33,46 +34,54 @@ class DegenerateRotationError(ValueError):
     """Fewer than two usable, non-parallel correspondences: the rotation is not determined."""
 
 
-def _weights(w: Optional[Tensor], like: Tensor) -> Tensor:
+def _f64(x) -> np.ndarray:
+    return np.asarray(x, dtype=np.float64)
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-300)
+
+
+def _rng(generator: Optional[np.random.Generator]) -> np.random.Generator:
+    return np.random.default_rng(0) if generator is None else generator
+
+
+def _weights(w, shape: tuple) -> np.ndarray:
     if w is None:
-        return torch.ones(like.shape[:-1], dtype=torch.float64, device=like.device)
-    w = w.to(torch.float64)
-    if not bool(torch.isfinite(w).all()) or bool((w < 0).any()):
+        return np.ones(shape)
+    w = _f64(w)
+    if not np.isfinite(w).all() or (w < 0).any():
         raise ValueError("weights must be finite and >= 0")
     return w
 
 
-def _normal_equations(origins: Tensor, directions: Tensor, weights: Optional[Tensor]):
-    o = origins.to(torch.float64)
-    d = torch.nn.functional.normalize(directions.to(torch.float64), dim=-1)
-    w = _weights(weights, o)
-    wsum = w.sum(-1)  # [...]
-    o_bar = (w[..., None] * o).sum(-2) / wsum.clamp_min(1e-300)[..., None]  # centring for precision
+def _normal_equations(origins, directions, weights):
+    """`(A [..., 3, 3], b [..., 3], o_bar [..., 3], wsum [...])` of the weighted line problem, with the
+    origins centred on their weighted mean `o_bar` (for precision far from the submap origin)."""
+    o = _f64(origins)
+    d = _unit(_f64(directions))
+    w = _weights(weights, o.shape[:-1])
+    wsum = w.sum(-1)
+    o_bar = (w[..., None] * o).sum(-2) / np.maximum(wsum, 1e-300)[..., None]
     oc = o - o_bar[..., None, :]
-    eye = torch.eye(3, dtype=torch.float64, device=o.device)
-    A = wsum[..., None, None] * eye - torch.einsum("...m,...ma,...mb->...ab", w, d, d)
-    b = (w[..., None] * (oc - d * (d * oc).sum(-1, keepdim=True))).sum(-2)
+    A = wsum[..., None, None] * np.eye(3) - np.einsum("...m,...ma,...mb->...ab", w, d, d)
+    b = (w[..., None] * (oc - d * (d * oc).sum(-1, keepdims=True))).sum(-2)
     return A, b, o_bar, wsum
 
 
-def lines_condition(directions: Tensor, weights: Optional[Tensor] = None) -> Tensor:
+def lines_condition(directions, weights=None) -> np.ndarray:
     """Conditioning `lambda_min / lambda_max` of `A = sum_i w_i (I - d_i d_i^T)`, `[..., M, 3] -> [...]`.
 
     In [0, 1]: 0 when all lines are parallel, 1 for isotropic directions.
     """
-    A, _, _, _ = _normal_equations(torch.zeros_like(directions), directions, weights)
-    ev = torch.linalg.eigvalsh(A)
-    return ev[..., 0] / ev[..., 2].clamp_min(1e-300)
+    d = _f64(directions)
+    A, _, _, _ = _normal_equations(np.zeros_like(d), d, weights)
+    ev = np.linalg.eigvalsh(A)
+    return ev[..., 0] / np.maximum(ev[..., 2], 1e-300)
 
 
-def centre_from_lines(
-    origins: Tensor,
-    directions: Tensor,
-    weights: Optional[Tensor] = None,
-    *,
-    min_condition: float = 1e-6,
-    on_degenerate: str = "raise",
-) -> Tensor:
+def centre_from_lines(origins, directions, weights=None, *, min_condition: float = 1e-6,
+                      on_degenerate: str = "raise") -> np.ndarray:  # fmt: skip
     """Point nearest to weighted lines: `argmin_c sum_i w_i ||(I - d_i d_i^T)(c - o_i)||^2`.
 
     Closed form: `A c = b` with `A = sum w (I - d d^T)`, `b = sum w (I - d d^T) o` (origins are
@@ -86,119 +95,127 @@ def centre_from_lines(
             (scale-free) or all weights are 0.
         on_degenerate: "raise" -> `DegenerateLinesError`; "nan" -> NaN centre for those batch entries.
     Returns:
-        `[..., 3]` centre, dtype of `origins`.
+        `[..., 3]` centre.
     """
+    if on_degenerate not in ("raise", "nan"):
+        raise ValueError(f"on_degenerate must be 'raise' or 'nan', got {on_degenerate!r}")
     A, b, o_bar, wsum = _normal_equations(origins, directions, weights)
-    ev = torch.linalg.eigvalsh(A)
-    cond = torch.where(wsum > 0, ev[..., 0] / ev[..., 2].clamp_min(1e-300), torch.zeros_like(wsum))
+    ev = np.linalg.eigvalsh(A)
+    cond = np.where(wsum > 0, ev[..., 0] / np.maximum(ev[..., 2], 1e-300), 0.0)
     bad = ~(cond >= min_condition)
-    if bool(bad.any()):
-        if on_degenerate == "raise":
-            worst = float(cond.min())
-            raise DegenerateLinesError(
-                f"lines are degenerate (parallel or zero weight): condition {worst:.3g} < {min_condition:g}",
-                worst,
-            )
-        if on_degenerate != "nan":
-            raise ValueError(f"on_degenerate must be 'raise' or 'nan', got {on_degenerate!r}")
-    eye = torch.eye(3, dtype=A.dtype, device=A.device)
-    A_safe = torch.where(bad[..., None, None], eye.expand_as(A), A)
-    c = torch.linalg.solve(A_safe, b[..., None])[..., 0] + o_bar
-    c = torch.where(bad[..., None], torch.full_like(c, float("nan")), c)
-    return c.to(origins.dtype)
+    if bad.any() and on_degenerate == "raise":
+        worst = float(cond.min())
+        raise DegenerateLinesError(
+            f"lines are degenerate (parallel or zero weight): condition {worst:.3g} < {min_condition:g}", worst)
+    A_safe = np.where(bad[..., None, None], np.eye(3), A)
+    c = np.linalg.solve(A_safe, b[..., None])[..., 0] + o_bar
+    return np.where(bad[..., None], np.nan, c)
 
 
-def line_distances(origins: Tensor, directions: Tensor, point: Tensor) -> Tensor:
+def line_distances(origins, directions, point) -> np.ndarray:
     """Perpendicular distances `||(I - d d^T)(p - o)||` of `point [..., 3]` to lines `[..., M, 3]` -> `[..., M]`."""
-    d = torch.nn.functional.normalize(directions, dim=-1)
-    v = point[..., None, :] - origins
-    return (v - d * (d * v).sum(-1, keepdim=True)).norm(dim=-1)
+    d = _unit(_f64(directions))
+    v = _f64(point)[..., None, :] - _f64(origins)
+    return np.linalg.norm(v - d * (d * v).sum(-1, keepdims=True), axis=-1)
 
 
 class RobustCentre(NamedTuple):
     """Result of `robust_centre_from_lines`; `M` lines."""
 
-    centre: Tensor  # [3] submap frame
-    inliers: Tensor  # [M] bool, perpendicular distance < threshold
-    distances: Tensor  # [M] perpendicular distances to the final centre (metres)
-    weights: Tensor  # [M] final IRLS weights (prior weight x robust factor)
+    centre: np.ndarray  # [3] submap frame
+    inliers: np.ndarray  # [M] bool, perpendicular distance < threshold
+    distances: np.ndarray  # [M] perpendicular distances to the final centre (metres)
+    weights: np.ndarray  # [M] final IRLS weights (prior weight x robust factor)
     condition: float  # lambda_min / lambda_max of the final weighted normal matrix
     residual: float  # prior-weighted RMS distance of the inliers (metres)
     inlier_fraction: float  # prior-weight fraction of inliers
 
 
-def robust_centre_from_lines(
-    origins: Tensor,
-    directions: Tensor,
-    weights: Optional[Tensor] = None,
-    *,
-    threshold: float,
-    hypotheses: int = 256,
-    iters: int = 10,
-    min_condition: float = 1e-6,
-    generator: Optional[torch.Generator] = None,
-) -> RobustCentre:
+class _LineForms(NamedTuple):
+    """Lines `[M]` as quadratic forms, origins centred on `o_bar` for precision far from the submap
+    origin: the squared distance of a point `p` (centred) to line m is
+    `p^T P_m p - 2 p^T P_m o_m + o_m^T P_m o_m` with `P_m = I - d_m d_m^T`."""
+
+    o_bar: np.ndarray  # [3]
+    P: np.ndarray  # [M, 9] flattened projectors
+    Po: np.ndarray  # [M, 3] P_m o_m
+    oPo: np.ndarray  # [M] o_m^T P_m o_m
+    d: np.ndarray  # [M, 3] unit directions
+
+    @classmethod
+    def of(cls, origins, directions) -> _LineForms:
+        o, d = _f64(origins), _unit(_f64(directions))
+        o_bar = o.mean(0)
+        oc = o - o_bar
+        Po = oc - d * (d * oc).sum(-1, keepdims=True)
+        P = (np.eye(3) - d[:, :, None] * d[:, None, :]).reshape(-1, 9)
+        return cls(o_bar, P, Po, (oc * Po).sum(-1), d)
+
+    def squared_distances(self, points: np.ndarray) -> np.ndarray:
+        """`[H, M]` for centred points `[H, 3]`: two matrix products for all pairs."""
+        quad = (points[:, :, None] * points[:, None, :]).reshape(-1, 9) @ self.P.T
+        return np.clip(quad - 2 * points @ self.Po.T + self.oPo, 0, None)
+
+    def solve(self, w: np.ndarray) -> np.ndarray:
+        """The centred centre `[3]` of the weighted normal equations `(sum_m w_m P_m) c = sum_m w_m P_m o_m`."""
+        return np.linalg.solve((w @ self.P).reshape(3, 3), w @ self.Po)
+
+
+def robust_centre_from_lines(origins, directions, weights=None, *, threshold: float, hypotheses: int = 256,
+                             iters: int = 10, min_condition: float = 1e-6,
+                             generator: Optional[np.random.Generator] = None) -> RobustCentre:  # fmt: skip
     """Outlier-tolerant centre: RANSAC over line pairs, then Cauchy IRLS on the perpendicular distances.
 
     Each hypothesis is the point nearest to two lines drawn with probability ~ weights; it scores
     `sum_i w_i max(0, 1 - (dist_i / threshold)^2)`. The best one seeds IRLS with robust weights
-    `w_i / (1 + (dist_i / threshold)^2)`, refitting with `centre_from_lines`.
+    `w_i / (1 + (dist_i / threshold)^2)`, refitting the weighted normal equations.
 
     Args:
         origins, directions: `[M, 3]`; weights: `[M]` >= 0 or None.
         threshold: inlier distance (metres; a scale of the expected line noise, e.g. 3 sigma).
-        generator: for reproducibility (default: a fresh generator seeded 0 on the inputs' device).
+        generator: for reproducibility (default: `np.random.default_rng(0)`).
     Raises:
         DegenerateLinesError: if the lines (or the final inliers) are degenerate.
     """
-    M = origins.shape[0]
-    w0 = _weights(weights, origins)
-    if generator is None:
-        generator = torch.Generator(device=origins.device).manual_seed(0)
-    o64, d64 = origins.to(torch.float64), directions.to(torch.float64)
-    best = centre_from_lines(o64, d64, w0, min_condition=min_condition).to(torch.float64)
+    lines = _LineForms.of(origins, directions)
+    M = len(lines.oPo)
+    w0 = _weights(weights, (M,))
+    best = centre_from_lines(origins, directions, w0, min_condition=min_condition) - lines.o_bar  # raises if degenerate
     if M >= 2 and hypotheses > 0:
-        p = torch.where(w0 > 0, w0, torch.zeros_like(w0))
-        pairs = torch.multinomial(p, 2 * hypotheses, replacement=True, generator=generator).view(hypotheses, 2)
-        cand = centre_from_lines(o64[pairs], d64[pairs], None, min_condition=1e-9, on_degenerate="nan")
-        cand = torch.cat([cand, best[None]], dim=0)  # the plain weighted solution competes too
-        dist = line_distances(o64[None], d64[None], cand)  # [H+1, M]
-        score = (w0 * (1 - (dist / threshold).square()).clamp_min(0)).sum(-1)
-        score = torch.nan_to_num(score, nan=-1.0)
+        pairs = _rng(generator).choice(M, size=(hypotheses, 2), p=w0 / w0.sum())
+        i, j = pairs[:, 0], pairs[:, 1]
+        # two lines: the eigenvalues of P_i + P_j are 2 and 1 +- |cos|, so the condition is (1 - |cos|) / 2
+        ok = (1 - np.abs((lines.d[i] * lines.d[j]).sum(-1))) / 2 >= 1e-9
+        A = np.where(ok[:, None, None], (lines.P[i] + lines.P[j]).reshape(-1, 3, 3), np.eye(3))
+        cand = np.linalg.solve(A, (lines.Po[i] + lines.Po[j])[..., None])[..., 0][ok]
+        cand = np.concatenate([cand, best[None]])  # the plain weighted solution competes too
+        score = (w0 * np.clip(1 - lines.squared_distances(cand) / threshold**2, 0, None)).sum(-1)
         best = cand[int(score.argmax())]
-    w = w0
     for _ in range(iters):
-        dist = line_distances(o64, d64, best)
-        w = w0 / (1 + (dist / threshold).square())
         # Cauchy factors are positive, so A stays as well conditioned as the lines checked above
         # allow; the conditioning of the final weights is checked once, after the loop.
-        A, b, o_bar, _ = _normal_equations(o64, d64, w)
-        new = torch.linalg.solve(A, b[..., None])[..., 0] + o_bar
-        moved = float((new - best).norm())
+        new = lines.solve(w0 / (1 + lines.squared_distances(best[None])[0] / threshold**2))
+        moved = float(np.linalg.norm(new - best))
         best = new
         if moved < 1e-9 * max(1.0, threshold):
             break
-    dist = line_distances(o64, d64, best)
-    w = w0 / (1 + (dist / threshold).square())
-    condition = float(lines_condition(d64, w))
+    dist = np.sqrt(lines.squared_distances(best[None])[0])
+    w = w0 / (1 + (dist / threshold) ** 2)
+    ev = np.linalg.eigvalsh((w @ lines.P).reshape(3, 3))
+    condition = float(ev[0] / max(ev[2], 1e-300))
     if not condition >= min_condition:
         raise DegenerateLinesError(f"IRLS weights leave the lines degenerate: condition {condition:.3g} < {min_condition:g}",
                                    condition)  # fmt: skip
     inl = dist < threshold
     wi = w0 * inl
-    resid = float(torch.sqrt((wi * dist.square()).sum() / wi.sum().clamp_min(1e-300)))
     return RobustCentre(
-        centre=best.to(origins.dtype),
-        inliers=inl,
-        distances=dist.to(origins.dtype),
-        weights=w.to(origins.dtype),
-        condition=condition,
-        residual=resid,
-        inlier_fraction=float(wi.sum() / w0.sum().clamp_min(1e-300)),
-    )
+        centre=best + lines.o_bar, inliers=inl, distances=dist, weights=w, condition=condition,
+        residual=float(np.sqrt((wi * dist**2).sum() / max(wi.sum(), 1e-300))),
+        inlier_fraction=float(wi.sum() / max(w0.sum(), 1e-300)),
+    )  # fmt: skip
 
 
-def pixel_bearings(pixels: Tensor, K: Tensor) -> Tensor:
+def pixel_bearings(pixels, K) -> np.ndarray:
     """Unit camera-frame (OpenCV) bearings `normalize(K^-1 [x, y, 1])`.
 
     Args:
@@ -207,61 +224,66 @@ def pixel_bearings(pixels: Tensor, K: Tensor) -> Tensor:
     Returns:
         `[..., M, 3]` unit bearings.
     """
-    p = torch.cat([pixels, torch.ones_like(pixels[..., :1])], dim=-1).to(torch.float64)
-    Kinv = torch.linalg.inv(K.to(torch.float64))
-    rays = torch.einsum("...ab,...mb->...ma", Kinv, p)
-    return torch.nn.functional.normalize(rays, dim=-1).to(pixels.dtype)
+    p = _f64(pixels)
+    p = np.concatenate([p, np.ones_like(p[..., :1])], axis=-1)
+    return _unit(np.einsum("...ab,...mb->...ma", np.linalg.inv(_f64(K)), p))
 
 
-def kabsch_rotation(src: Tensor, dst: Tensor, weights: Optional[Tensor] = None) -> Tensor:
+def kabsch_rotation(src, dst, weights=None) -> np.ndarray:
     """Weighted Wahba/Kabsch: the proper rotation R minimising `sum_i w_i ||dst_i - R src_i||^2`.
 
     `src, dst [..., M, 3]` unit vectors (e.g. src = camera bearings, dst = submap directions, giving
     R = R_c2w), `weights [..., M]` >= 0. SVD of `B = sum w dst src^T = U S V^T`;
     `R = U diag(1, 1, det(U V^T)) V^T` (never a reflection). Returns `[..., 3, 3]`.
     """
-    s, t = src.to(torch.float64), dst.to(torch.float64)
-    w = _weights(weights, s)
-    B = torch.einsum("...m,...ma,...mb->...ab", w, t, s)
-    U, _, Vh = torch.linalg.svd(B)
-    det = torch.linalg.det(U @ Vh)
-    D = torch.ones(det.shape + (3,), dtype=torch.float64, device=s.device)
-    D[..., 2] = torch.sign(det) + (det == 0).to(det.dtype)
-    R = U @ (D[..., :, None] * Vh)
-    return R.to(src.dtype)
+    s, t = _f64(src), _f64(dst)
+    w = _weights(weights, s.shape[:-1])
+    U, _, Vh = np.linalg.svd(np.einsum("...m,...ma,...mb->...ab", w, t, s))
+    det = np.linalg.det(U @ Vh)
+    D = np.ones(det.shape + (3,))
+    D[..., 2] = np.sign(det) + (det == 0)
+    return U @ (D[..., :, None] * Vh)
 
 
-def angular_residuals(R: Tensor, src: Tensor, dst: Tensor) -> Tensor:
+def angular_residuals(R, src, dst) -> np.ndarray:
     """Angles (radians) between `R src_i` and `dst_i`: rotations `R [..., 3, 3]`, `src, dst [..., M, 3]`
     -> `[..., M]`. The directions are normalised before the rotation, which keeps them unit: with
     many hypotheses `R [H, 3, 3]` against one `src [1, M, 3]` that is M normalisations, not H x M."""
-    s = torch.nn.functional.normalize(src, dim=-1)
-    t = torch.nn.functional.normalize(dst, dim=-1)
-    rs = torch.einsum("...ab,...mb->...ma", R, s)
-    return torch.atan2(torch.linalg.vector_norm(torch.cross(rs, t, dim=-1), dim=-1), (rs * t).sum(-1))
+    s, t = _unit(_f64(src)), _unit(_f64(dst))
+    rs = np.einsum("...ab,...mb->...ma", _f64(R), s)
+    return np.arctan2(np.linalg.norm(np.cross(rs, t), axis=-1), (rs * t).sum(-1))
+
+
+def _pair_rotations(b1, b2, t1, t2) -> tuple[np.ndarray, np.ndarray]:
+    """`(R [H, 3, 3], ok [H])`: the rotations taking unit bearings `b1, b2 [H, 3]` closest to `t1, t2`,
+    in closed form. With two equally weighted vectors the Kabsch optimum maps the bisector to the
+    bisector and the plane normal to the plane normal (swapping the pair is a symmetry of the
+    problem); `ok` is False where either pair is (nearly) parallel and the rotation undetermined."""
+
+    def frame(a, c):
+        n = np.cross(a, c)
+        s = np.linalg.norm(n, axis=-1, keepdims=True)
+        u, n = _unit(a + c), n / np.maximum(s, 1e-300)
+        return np.stack([u, np.cross(n, u), n], -1), s[..., 0] > 1e-6
+
+    Fc, ok_c = frame(b1, b2)
+    Fw, ok_w = frame(t1, t2)
+    return Fw @ np.swapaxes(Fc, -1, -2), ok_c & ok_w
 
 
 class RotationSolution(NamedTuple):
     """Result of `robust_rotation`; `M` correspondences."""
 
-    rotation: Tensor  # [3, 3] R_c2w (camera OpenCV -> submap)
-    inliers: Tensor  # [M] bool, angular residual < threshold
-    residuals_deg: Tensor  # [M] angular residuals of all correspondences (degrees)
+    rotation: np.ndarray  # [3, 3] R_c2w (camera OpenCV -> submap)
+    inliers: np.ndarray  # [M] bool, angular residual < threshold
+    residuals_deg: np.ndarray  # [M] angular residuals of all correspondences (degrees)
     residual_deg: float  # weighted RMS angular residual of the inliers (degrees)
     inlier_fraction: float  # weight fraction of inliers (a confidence in [0, 1])
     num_inliers: int
 
 
-def robust_rotation(
-    bearings_cam: Tensor,
-    dirs_world: Tensor,
-    weights: Optional[Tensor] = None,
-    *,
-    threshold_deg: float = 2.0,
-    hypotheses: int = 256,
-    refine_iters: int = 5,
-    generator: Optional[torch.Generator] = None,
-) -> RotationSolution:
+def robust_rotation(bearings_cam, dirs_world, weights=None, *, threshold_deg: float = 2.0, hypotheses: int = 256,
+                    refine_iters: int = 5, generator: Optional[np.random.Generator] = None) -> RotationSolution:  # fmt: skip
     """RANSAC + weighted Kabsch for `R_c2w` with `dirs_world_i ~ R_c2w bearings_cam_i`.
 
     Minimal sets are pairs of correspondences (drawn with probability ~ weights), solved in one
@@ -273,67 +295,47 @@ def robust_rotation(
         dirs_world: `[M, 3]` unit submap-frame directions from the camera centre to the matched points.
         weights: `[M]` >= 0 match confidences, or None. Non-finite rows get weight 0.
         threshold_deg: inlier angle.
-        generator: for reproducibility (default: a fresh generator seeded 0 on the inputs' device).
+        generator: for reproducibility (default: `np.random.default_rng(0)`).
     Raises:
         DegenerateRotationError: fewer than 2 usable correspondences, or no non-parallel inlier pair.
     """
-    b = bearings_cam.to(torch.float64)
-    t = dirs_world.to(torch.float64)
-    w = _weights(weights, b)
-    finite = torch.isfinite(b).all(-1) & torch.isfinite(t).all(-1)
-    w = torch.where(finite, w, torch.zeros_like(w))
-    b = torch.where(finite[:, None], b, torch.zeros_like(b))
-    t = torch.where(finite[:, None], t, torch.zeros_like(t))
+    b, t = _f64(bearings_cam), _f64(dirs_world)
+    finite = np.isfinite(b).all(-1) & np.isfinite(t).all(-1)
+    w = np.where(finite, _weights(weights, b.shape[:-1]), 0.0)
+    b, t = _unit(np.where(finite[:, None], b, 0.0)), _unit(np.where(finite[:, None], t, 0.0))
     if int((w > 0).sum()) < 2:
         raise DegenerateRotationError("need at least 2 correspondences with positive weight")
     thr = math.radians(threshold_deg)
-    if generator is None:
-        generator = torch.Generator(device=b.device).manual_seed(0)
-
-    pairs = torch.multinomial(w, 2 * hypotheses, replacement=True, generator=generator).view(hypotheses, 2)
-    Rh = kabsch_rotation(b[pairs], t[pairs])  # [H, 3, 3]
-    res = angular_residuals(Rh, b[None], t[None])  # [H, M]
-    score = (w * (1 - (res / thr).square()).clamp_min(0)).sum(-1)
-    # a hypothesis from (nearly) parallel pairs is not a rotation estimate
-    sep = torch.cross(b[pairs[:, 0]], b[pairs[:, 1]], dim=-1).norm(dim=-1)
-    score = torch.where(sep > 1e-6, score, torch.full_like(score, -1.0))
-    R = Rh[int(score.argmax())]
-    inl = (res[int(score.argmax())] < thr) & (w > 0)
+    pairs = _rng(generator).choice(len(w), size=(hypotheses, 2), p=w / w.sum())
+    Rh, ok = _pair_rotations(b[pairs[:, 0]], b[pairs[:, 1]], t[pairs[:, 0]], t[pairs[:, 1]])  # [H, 3, 3]
+    # cos(angle) = (R b) . t = <R, t b^T>: every hypothesis against every match in one product
+    res = np.arccos(np.clip(Rh.reshape(-1, 9) @ (t[:, :, None] * b[:, None, :]).reshape(-1, 9).T, -1, 1))  # [H, M]
+    score = np.where(ok, (w * np.clip(1 - (res / thr) ** 2, 0, None)).sum(-1), -1.0)
+    h = int(score.argmax())
+    R, inl = Rh[h], (res[h] < thr) & (w > 0)
     for _ in range(refine_iters):
         wi = w * inl
         if int((wi > 0).sum()) < 2:
             break
-        R_new = kabsch_rotation(b, t, wi)
-        inl_new = (angular_residuals(R_new, b, t) < thr) & (w > 0)
-        R = R_new
-        if bool((inl_new == inl).all()):
+        R = kabsch_rotation(b, t, wi)
+        inl_new = (angular_residuals(R, b, t) < thr) & (w > 0)
+        if np.array_equal(inl_new, inl):
             break
         inl = inl_new
     bi = b[inl]
-    ev = torch.linalg.eigvalsh(bi.T @ bi)  # rank >= 2 <=> two non-parallel inlier bearings
+    ev = np.linalg.eigvalsh(bi.T @ bi)  # rank >= 2 <=> two non-parallel inlier bearings
     if bi.shape[0] < 2 or float(ev[1]) <= 1e-12 * max(float(ev[2]), 1e-300):
         raise DegenerateRotationError("fewer than two non-parallel inlier correspondences")
     res = angular_residuals(R, b, t)
     wi = w * inl
-    rms = float(torch.sqrt((wi * res.square()).sum() / wi.sum()))
     return RotationSolution(
-        rotation=R.to(bearings_cam.dtype),
-        inliers=inl,
-        residuals_deg=torch.rad2deg(res).to(bearings_cam.dtype),
-        residual_deg=math.degrees(rms),
-        inlier_fraction=float(wi.sum() / w.sum()),
-        num_inliers=int(inl.sum()),
-    )
+        rotation=R, inliers=inl, residuals_deg=np.degrees(res),
+        residual_deg=math.degrees(math.sqrt(float((wi * res**2).sum() / wi.sum()))),
+        inlier_fraction=float(wi.sum() / w.sum()), num_inliers=int(inl.sum()),
+    )  # fmt: skip
 
 
-def rotation_from_correspondences(
-    centre: Tensor,
-    points: Tensor,
-    pixels: Tensor,
-    K: Tensor,
-    weights: Optional[Tensor] = None,
-    **kwargs,
-) -> RotationSolution:
+def rotation_from_correspondences(centre, points, pixels, K, weights=None, **kwargs) -> RotationSolution:
     """Robust `R_c2w` given the camera centre, from point-pixel matches.
 
     The bearing of `pixels[i]` (camera frame, via `K`) must align with `normalize(points[i] - centre)`
@@ -347,16 +349,18 @@ def rotation_from_correspondences(
         **kwargs: passed to `robust_rotation` (threshold_deg, hypotheses, refine_iters, generator).
     Points at the centre (zero direction) get weight 0.
     """
-    v = points.to(torch.float64) - centre.to(torch.float64)
-    n = v.norm(dim=-1, keepdim=True)
-    dirs = torch.where(n > 0, v / n.clamp_min(1e-300), torch.full_like(v, float("nan")))
+    v = _f64(points) - _f64(centre)
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        dirs = np.where(n > 0, v / n, np.nan)
     return robust_rotation(pixel_bearings(pixels, K), dirs, weights, **kwargs)
 
 
-def c2w_from_rotation_centre(R_c2w: Tensor, centre: Tensor) -> Tensor:
+def c2w_from_rotation_centre(R_c2w, centre) -> np.ndarray:
     """`c2w_cv [..., 4, 4]` = `[[R_c2w, centre], [0, 0, 0, 1]]` from `R_c2w [..., 3, 3]`, `centre [..., 3]`."""
-    out = torch.zeros(R_c2w.shape[:-2] + (4, 4), dtype=R_c2w.dtype, device=R_c2w.device)
-    out[..., :3, :3] = R_c2w
-    out[..., :3, 3] = centre.to(R_c2w.dtype)
+    R = _f64(R_c2w)
+    out = np.zeros(R.shape[:-2] + (4, 4))
+    out[..., :3, :3] = R
+    out[..., :3, 3] = _f64(centre)
     out[..., 3, 3] = 1
     return out
