@@ -8,7 +8,7 @@
 export PYTHONUNBUFFERED=1 TORCH_EXTENSIONS_DIR=/tmp/ext
 _pip() { python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$1" "${@:2}"; }
 if [ ! -d /tmp/site/gsplat ]; then
-  _pip /tmp/site .whl/*.whl || return 1
+  _pip /tmp/site "${WHEELS:-.whl}"/*.whl || return 1  # WHEELS: another wheel folder (e.g. a slimmer set)
 fi
 if [ -d .gpu6/whl ] && [ ! -e /tmp/site6/.done ]; then
   _pip /tmp/site6 .gpu6/whl/*.whl && touch /tmp/site6/.done || return 1
