@@ -48,6 +48,8 @@ from reloc.pose.solvers import (
 )
 
 Mode = Literal["paper", "improved"]
+
+
 @dataclass(frozen=True)
 class SixDGSConfig:
     backbone: str = "effnet_lite0"
