@@ -160,6 +160,11 @@ class _LineForms(NamedTuple):
         """The centred centre `[3]` of the weighted normal equations `(sum_m w_m P_m) c = sum_m w_m P_m o_m`."""
         return np.linalg.solve((w @ self.P).reshape(3, 3), w @ self.Po)
 
+    def condition(self, w: np.ndarray) -> float:
+        """`lambda_min / lambda_max` of `sum_m w_m P_m` (0 for parallel lines or all-zero weights)."""
+        ev = np.linalg.eigvalsh((w @ self.P).reshape(3, 3))
+        return float(ev[0] / max(ev[2], 1e-300))
+
 
 def robust_centre_from_lines(origins, directions, weights=None, *, threshold: float, hypotheses: int = 256,
                              iters: int = 10, min_condition: float = 1e-6,
@@ -180,7 +185,11 @@ def robust_centre_from_lines(origins, directions, weights=None, *, threshold: fl
     lines = _LineForms.of(origins, directions)
     M = len(lines.oPo)
     w0 = _weights(weights, (M,))
-    best = centre_from_lines(origins, directions, w0, min_condition=min_condition) - lines.o_bar  # raises if degenerate
+    condition = lines.condition(w0)
+    if not condition >= min_condition:
+        raise DegenerateLinesError(
+            f"lines are degenerate (parallel or zero weight): condition {condition:.3g} < {min_condition:g}", condition)
+    best = lines.solve(w0)
     if M >= 2 and hypotheses > 0:
         pairs = _rng(generator).choice(M, size=(hypotheses, 2), p=w0 / w0.sum())
         i, j = pairs[:, 0], pairs[:, 1]
@@ -201,8 +210,7 @@ def robust_centre_from_lines(origins, directions, weights=None, *, threshold: fl
             break
     dist = np.sqrt(lines.squared_distances(best[None])[0])
     w = w0 / (1 + (dist / threshold) ** 2)
-    ev = np.linalg.eigvalsh((w @ lines.P).reshape(3, 3))
-    condition = float(ev[0] / max(ev[2], 1e-300))
+    condition = lines.condition(w)
     if not condition >= min_condition:
         raise DegenerateLinesError(f"IRLS weights leave the lines degenerate: condition {condition:.3g} < {min_condition:g}",
                                    condition)  # fmt: skip
