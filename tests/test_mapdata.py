@@ -57,7 +57,7 @@ def test_query_errors(world_copy):
 
 
 def test_validate_command(tiny_world, world_copy):
-    env = dict(os.environ, COLUMNS="250")  # rich wraps to the terminal width
+    env = dict(os.environ, COLUMNS="1000")  # rich wraps to the terminal width; temporary paths are long
     run = lambda root: subprocess.run([sys.executable, "-m", "reloc.cli.validate", str(root)],  # noqa: E731
                                       capture_output=True, text=True, env=env)  # fmt: skip
     ok = run(tiny_world)
@@ -65,4 +65,4 @@ def test_validate_command(tiny_world, world_copy):
     assert "3 submaps" in ok.stdout and "hard negatives" in ok.stdout
     (world_copy / "submap_001" / "images" / "kf_0002.png").write_bytes(b"broken")
     bad = run(world_copy)
-    assert bad.returncode == 1 and "kf_0002.png cannot be read" in bad.stdout
+    assert bad.returncode == 1 and "kf_0002.png cannot be read" in " ".join(bad.stdout.split())

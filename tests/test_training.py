@@ -16,6 +16,7 @@ import subprocess
 import sys
 import time
 import urllib.request
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +27,7 @@ from plyfile import PlyData
 from regsplatfacto.data.ply import read_points_ply
 from regsplatfacto.method_configs import VARIANTS
 from reloc.checkpoints import load_pipeline
+from reloc.eval.localize import METHODS
 from reloc.eval.recon import reconstruction_metrics
 from reloc.mvs.priors import write_exact_priors
 
@@ -42,19 +44,31 @@ SHORT = [  # a CI-sized schedule: 200 steps at full resolution, refinement and C
 RANDOM_INIT = {"regsplatfacto-photo", "regsplatfacto-mvsa"}
 
 
+# Six trainings make this module's fixture: it may take longer than the suite's per-test limit.
+pytestmark = pytest.mark.timeout(1800)
+
+
 @pytest.fixture(scope="module")
 def runs(tiny_world, tmp_path_factory):
-    """method → config.yml of a short training run of each variant on the tiny world's submap_001."""
+    """method → config.yml of a short training run of each variant on the tiny world's submap_001.
+
+    Two at a time, one thread each: a run spends a fifth of its time importing nerfstudio on one
+    core, and two single-threaded runs finish ~1.7x sooner than the same two one after the other."""
     root = tmp_path_factory.mktemp("training")
     world = root / "world"
     shutil.copytree(tiny_world, world)
     write_exact_priors(world / "submap_001")
-    out = {}
-    for method in VARIANTS:
-        proc = subprocess.run([str(BIN / "ns-train"), method, "--output-dir", str(root / "outputs"), *SHORT,
+
+    def train(method: str) -> subprocess.CompletedProcess:
+        return subprocess.run([str(BIN / "ns-train"), method, "--output-dir", str(root / "outputs"), *SHORT,
                                "metric-submap", "--data", str(world / "submap_001")],
-                              capture_output=True, text=True, env=ENV)  # fmt: skip
-        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+                              capture_output=True, text=True, env=dict(ENV, OMP_NUM_THREADS="1"))  # fmt: skip
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        procs = dict(zip(VARIANTS, pool.map(train, VARIANTS)))
+    out = {}
+    for method, proc in procs.items():
+        assert proc.returncode == 0, (method, proc.stdout[-3000:] + proc.stderr[-3000:])
         (config,) = (root / "outputs" / "submap_001" / method).glob("*/config.yml")
         out[method] = config
     return out
@@ -202,7 +216,7 @@ def test_recon_command(runs, tmp_path):
 
 
 def test_render_at_a_pose_is_the_keyframe_render(runs):
-    """`TrainedSubmap.render_rgb` from a keyframe's OpenCV pose and intrinsics reproduces the
+    """`TrainedSubmap.render` from a keyframe's OpenCV pose and intrinsics reproduces the
     model's own render of that keyframe camera (the GL/CV and intrinsics plumbing of the panels)."""
     from regsplatfacto.geometry import c2w_cv_from_gl
     from reloc.eval.localize import EvalConfig, TrainedSubmap
@@ -212,18 +226,22 @@ def test_render_at_a_pose_is_the_keyframe_render(runs):
     sm = TrainedSubmap(runs["regsplatfacto"], SubmapEntry("submap_001", world / "submap_001", np.eye(4)), EvalConfig())
     cam = sm.pipeline.datamanager.train_dataset.cameras[2:3]
     with torch.no_grad():
-        expected = sm.pipeline.model.get_outputs_for_camera(cam)["rgb"].numpy()
+        out = sm.pipeline.model.get_outputs_for_camera(cam)
+    expected = out["rgb"].numpy()
+    expected_depth = (out["depth"][..., 0] * (out["accumulation"][..., 0] > sm.cfg.min_accumulation)).numpy()
     c2w_gl = np.eye(4)
     c2w_gl[:3] = cam.camera_to_worlds[0].numpy()
     K = cam.get_intrinsics_matrices()[0].numpy()
-    got = sm.render_rgb(c2w_cv_from_gl(c2w_gl), K, int(cam.width), int(cam.height))
+    got, depth = sm.render(c2w_cv_from_gl(c2w_gl), K, int(cam.width), int(cam.height))
     assert got.shape == expected.shape and got.dtype == np.uint8
     assert np.abs(got / 255.0 - expected).max() <= 0.5 / 255 + 1e-4
     assert expected.std() > 0.02  # a real image, not a blank one
+    np.testing.assert_allclose(depth, expected_depth, rtol=1e-5, atol=1e-5)
+    assert (depth > 0).mean() > 0.5  # a terrain view: mostly opaque, in metres
 
 
 def test_reloc_eval_end_to_end(runs, metrics, tmp_path):
-    """index → retrieve → reloc-eval (6DGS trained on the fly, both modes, and PnP) over two
+    """index → retrieve → reloc-eval (6DGS trained on the fly, both modes, refined, and PnP) over two
     variants on the tiny world: every output (with Table I from reloc-recon's metrics, and the
     qualitative panels), a consistent summary, and a rerun that resumes."""
     outputs = runs["regsplatfacto"].parents[3]
@@ -241,7 +259,8 @@ def test_reloc_eval_end_to_end(runs, metrics, tmp_path):
            "--out", str(out), "--variants", "regsplatfacto", "regsplatfacto-photo", "--eval.top-k", "2",
            "--eval.train-missing", "--eval.sixdgs.short-side", "128", "--eval.sixdgs.width", "64",
            "--eval.sixdgs.rays.cells", "12", "--eval.sixdgs.rays.max-gaussians", "200",
-           "--eval.sixdgs-train.steps", "10", "--recon", str(recon), "--panels", "2"]  # fmt: skip
+           "--eval.sixdgs-train.steps", "10", "--recon", str(recon), "--panels", "2",
+           "--eval.methods", *METHODS]  # fmt: skip
     proc = subprocess.run(cmd, capture_output=True, text=True, env=ENV)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     for name in ("summary.json", "per_query.csv", "report.md", "pose_errors_per_rank.png", "results.jsonl",
@@ -249,11 +268,12 @@ def test_reloc_eval_end_to_end(runs, metrics, tmp_path):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     n_queries = len(json.loads((world / "queries.json").read_text())["queries"])
     lines = (out / "results.jsonl").read_text().splitlines()
-    assert len(lines) == 2 * 3 * n_queries  # variants x methods x queries
+    assert len(lines) == 2 * len(METHODS) * n_queries  # variants x methods x queries
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary["recall"]) == {"regsplatfacto", "regsplatfacto-photo"}
     for methods in summary["recall"].values():
-        assert set(methods) == {"6dgs-improved", "6dgs-paper", "pnp"}
+        assert set(methods) == set(METHODS)
+        assert set(METHODS) == {"6dgs-improved", "6dgs-paper", "pnp", "6dgs-improved-refined", "pnp-refined"}
         for m in methods.values():
             assert set(m) == {"10m_15deg", "2m_10deg"} and all(0.0 <= v <= 1.0 for v in m.values())
             assert m["2m_10deg"] <= m["10m_15deg"]
@@ -261,11 +281,21 @@ def test_reloc_eval_end_to_end(runs, metrics, tmp_path):
     assert [r["method"] for r in summary["table_i"]] == ["regsplatfacto-photo", "regsplatfacto"]  # the paper's order
     assert summary["table_i"][1]["chamfer"] == pytest.approx(metrics["regsplatfacto"][1]["chamfer"])
     for variant in ("regsplatfacto", "regsplatfacto-photo"):
-        for method in ("6dgs-improved", "6dgs-paper", "pnp"):
+        for method in METHODS:
             (panel,) = summary["panels"][variant][method]
             assert (out / "panels" / panel).stat().st_size > 0 and f"panels/{panel}" in (out / "report.md").read_text()
     ok = [c for line in lines for c in json.loads(line)["candidates"] if c["ok"]]
     assert ok and all(np.array(c["c2w_cv"]).shape == (4, 4) for c in ok)  # estimates are kept for the panels
+    # Refinement starts from its method's pose and keeps it exactly unless a round verified another.
+    records = {(r["variant"], r["method"], r["query"]): r for r in map(json.loads, lines)}
+    for (variant, method, query), r in records.items():
+        if not method.endswith("-refined"):
+            continue
+        coarse_rows = records[(variant, method.removesuffix("-refined"), query)]["candidates"]
+        for refined, coarse in zip(r["candidates"], coarse_rows):
+            assert refined["ok"] == coarse["ok"]
+            if refined["ok"] and not any(step["verified"] for step in refined["refine"]):
+                assert refined["c2w_cv"] == coarse["c2w_cv"] and refined["confidence"] == coarse["confidence"]
     # A rerun finds every record and adds none.
     proc = subprocess.run(cmd, capture_output=True, text=True, env=ENV)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]

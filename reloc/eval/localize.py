@@ -28,16 +28,24 @@ from reloc.mapdata import Query, SubmapEntry, load_map, load_queries
 from reloc.pose.backbone import make_backbone
 from reloc.pose.features import CachingMatcher, make_matcher
 from reloc.pose.pnp import PnPConfig, Reference, estimate_pose_pnp
+from reloc.pose.refine import RefineConfig, refine_pose
 from reloc.pose.scene import GaussianScene
 from reloc.pose.sixdgs import SixDGSConfig, estimate_pose
 from reloc.pose.sixdgs_train import TrainConfig, load_sixdgs, sixdgs_path, train_sixdgs, views_from_submap
 
-METHODS = ("6dgs-improved", "6dgs-paper", "pnp")
+METHODS = ("6dgs-improved", "6dgs-paper", "pnp", "6dgs-improved-refined", "pnp-refined")
+"""`6dgs-<mode>`: 6DGS; `pnp`: the paper's baseline against the candidate's retrieved keyframes;
+`<method>-refined`: then render-and-compare PnP from that method's pose (reloc.pose.refine)."""
+DEFAULT_METHODS = METHODS[:3]
+"""The paper's comparison. The refined methods are opt-in: on the CPU demo's maps (160x120, ~20 dB)
+few renders match their query (docs/benchmarks.md, "Render-and-compare refinement")."""
 
 
 @dataclass(frozen=True)
 class EvalConfig:
-    methods: tuple[str, ...] = METHODS
+    methods: tuple[str, ...] = DEFAULT_METHODS
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    """Rounds and acceptance of the `-refined` methods (their matcher and RANSAC: `pnp`'s)."""
     top_k: int = 3
     """Candidate submaps per query (from the retrieval file's ranking)."""
     pnp_references: int = 3
@@ -96,34 +104,39 @@ class TrainedSubmap:
         return self._sixdgs
 
     @torch.no_grad()
-    def render_rgb(self, c2w_cv: np.ndarray, K: np.ndarray, width: int, height: int) -> np.ndarray:
-        """`[height, width, 3]` uint8 render of the Gaussians from camera-to-submap `c2w_cv [4, 4]`
-        (OpenCV axes) with pixel intrinsics `K`."""
+    def _render(self, cam) -> tuple[np.ndarray, np.ndarray]:
+        """`(rgb [H, W, 3] uint8, depth [H, W] float64)` of one nerfstudio camera; depth is z-depth in
+        metres, 0 where the rendered opacity is below `min_accumulation`."""
+        out = self.pipeline.model.get_outputs_for_camera(cam.to(self.pipeline.model.device))
+        rgb = (out["rgb"].clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy()
+        depth = out["depth"][..., 0] * (out["accumulation"][..., 0] > self.cfg.min_accumulation)
+        return rgb, depth.cpu().numpy().astype(np.float64)
+
+    def render(self, c2w_cv: np.ndarray, K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+        """The Gaussians from camera-to-submap `c2w_cv [4, 4]` (OpenCV axes) with pixel intrinsics
+        `K`: `(rgb [height, width, 3] uint8, depth [height, width])` as `_render` (a
+        `reloc.pose.refine.Renderer`)."""
         from nerfstudio.cameras.cameras import Cameras
 
         c2w_gl = torch.tensor(c2w_gl_from_cv(np.asarray(c2w_cv, np.float64))[:3], dtype=torch.float32)
         cam = Cameras(camera_to_worlds=c2w_gl[None], fx=float(K[0, 0]), fy=float(K[1, 1]), cx=float(K[0, 2]),
-                      cy=float(K[1, 2]), width=int(width), height=int(height)).to(self.pipeline.model.device)  # fmt: skip
-        rgb = self.pipeline.model.get_outputs_for_camera(cam)["rgb"]
-        return (rgb.clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy()
+                      cy=float(K[1, 2]), width=int(width), height=int(height))  # fmt: skip
+        return self._render(cam)
 
-    @torch.no_grad()
     def reference(self, frame: str) -> Reference:
-        """Keyframe `frame` with the depth rendered from the Gaussians at its pose (0 where the
-        rendered opacity is low)."""
+        """Keyframe `frame` with the depth rendered from the Gaussians at its pose."""
         dm = self.pipeline.datamanager
         for dataset in (dm.train_dataset, dm.eval_dataset):
             names = [Path(p).stem for p in dataset.image_filenames]
             if frame in names:
                 i = names.index(frame)
-                cam = dataset.cameras[i : i + 1].to(self.pipeline.model.device)
-                out = self.pipeline.model.get_outputs_for_camera(cam)
-                depth = out["depth"][..., 0] * (out["accumulation"][..., 0] > self.cfg.min_accumulation)
+                cam = dataset.cameras[i : i + 1]
+                _, depth = self._render(cam)
                 image = np.asarray(Image.open(dataset.image_filenames[i]).convert("RGB"))
-                K = cam.get_intrinsics_matrices()[0].cpu().numpy().astype(np.float64)
+                K = cam.get_intrinsics_matrices()[0].numpy().astype(np.float64)
                 c2w_gl = np.eye(4)
-                c2w_gl[:3] = cam.camera_to_worlds[0].cpu().numpy()
-                return Reference(image, K, c2w_cv_from_gl(c2w_gl), depth.cpu().numpy().astype(np.float64))
+                c2w_gl[:3] = cam.camera_to_worlds[0].numpy()
+                return Reference(image, K, c2w_cv_from_gl(c2w_gl), depth)
         raise KeyError(f"{self.run}: keyframe {frame!r} is in neither split of the run's data")
 
 
@@ -214,9 +227,10 @@ def _localize(q: Query, retrieved: dict, variant: str, method: str, submaps: Tra
             rows.append(row)
             continue
         start = time.perf_counter()
-        if method.startswith("6dgs"):
+        base = method.removesuffix("-refined")
+        if base.startswith("6dgs"):
             model, backbone = sm.sixdgs()
-            est = estimate_pose(model, backbone(image[None]), torch.tensor(K, device=cfg.device), method.split("-")[1])
+            est = estimate_pose(model, backbone(image[None]), torch.tensor(K, device=cfg.device), base.split("-")[1])
             ok, c2w, conf, failure = est.ok, est.c2w_cv, est.confidence, est.failure
         else:
             frames = [f["frame"] for f in retrieved["top_frames"] if f["submap"] == cand["submap"]][: cfg.pnp_references]
@@ -224,6 +238,10 @@ def _localize(q: Query, retrieved: dict, variant: str, method: str, submaps: Tra
             res = estimate_pose_pnp(image, K, [sm.reference(f) for f in frames], cfg.pnp, matcher())
             ok, c2w, failure = res.ok, res.c2w_cv, res.failure or ""
             conf = res.num_inliers / max(1, res.num_correspondences) if ok else 0.0
+        if ok and base != method:
+            ref = refine_pose(image, K, c2w, sm.render, matcher(), cfg.refine, cfg.pnp)
+            # A pose its render verified outranks every unverified one (the methods' confidences are <= 1).
+            c2w, conf, row["refine"] = ref.c2w_cv, (1.0 + ref.inlier_share if ref.refined else conf), ref.rounds
         row["ms"] = 1e3 * (time.perf_counter() - start)
         if ok:
             t, r = pose_errors(c2w, sm.entry.T_world_submap, gt)

@@ -53,14 +53,14 @@ def render_panels(records: list[dict], map_root: Path, submaps: TrainedSubmaps, 
             sm = submaps.get(name, variant)
             K, w, h = q.intrinsics.K(), q.intrinsics.width, q.intrinsics.height
             gt_cv = c2w_cv_from_gl(invert_rigid(entries[name].T_world_submap) @ q.c2w_gl_world)
-            estimate = None if c is None or c.get("c2w_cv") is None else sm.render_rgb(np.array(c["c2w_cv"]), K, w, h)
+            estimate = None if c is None or c.get("c2w_cv") is None else sm.render(np.array(c["c2w_cv"]), K, w, h)[0]
             if c is None:
                 why = "; ".join(sorted({x["failure"] for x in r["candidates"] if x["failure"]}))
                 caption = "\n".join(textwrap.wrap("no estimate: " + why, 48)[:2])
             else:
                 caption = f"estimate: {c['t_err_m']:.2f} m, {c['r_err_deg']:.1f}° (rank {c['rank']})"
             rows.append((f"{q.name} ({q.revisit or 'query'})", np.asarray(Image.open(q.image_path).convert("RGB")),
-                         f"ground truth in {name}", sm.render_rgb(gt_cv, K, w, h), caption, estimate))  # fmt: skip
+                         f"ground truth in {name}", sm.render(gt_cv, K, w, h)[0], caption, estimate))  # fmt: skip
         if not rows:
             continue
         fig, axes = plt.subplots(len(rows), 3, figsize=(10, 2.6 * len(rows)), squeeze=False)

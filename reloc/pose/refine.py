@@ -1,0 +1,91 @@
+"""Render-and-compare pose refinement: from a coarse pose (6DGS's), render the submap's Gaussians
+there, match the query to the render, lift the render's keypoints to the submap frame with the
+rendered depth, and solve RANSAC PnP; repeat from the new pose.
+
+The render stands in for a keyframe taken where the query was, so the matcher sees two views a
+little apart instead of a query and a keyframe up to tens of metres away; what 6DGS gets roughly
+right (within the matcher's reach), this makes as exact as the map. A round that finds too few
+inliers leaves the pose where it was: the start is kept, marked unverified.
+
+Frames: submap frame in metres; cameras in OpenCV axes; `c2w_cv` is camera-to-submap; pixels and
+`K` with pixel centres at +0.5 (`reloc.pose.pnp`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Callable, Optional
+
+import numpy as np
+
+from regsplatfacto.geometry import rotation_angle_deg
+
+from .features import Matcher
+from .pnp import PnPConfig, Reference, estimate_pose_pnp
+
+Renderer = Callable[[np.ndarray, np.ndarray, int, int], tuple[np.ndarray, np.ndarray]]
+"""`(c2w_cv [4, 4], K [3, 3], width, height) -> (rgb [H, W, 3] uint8, depth [H, W])`: the Gaussians
+seen from a camera; depth is z-depth in metres, 0 where the render is not opaque enough to trust."""
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    rounds: int = 3
+    """Render -> match -> PnP rounds at most; each starts from the last pose a round moved to."""
+    min_inliers: int = 20
+    """The pose is refined (verified) only if a round ends with this many PnP inliers; a round with
+    fewer, but at least the PnP baseline's `min_inliers`, still moves the pose for the next round
+    (a start a metre off shares few features with its render), and if no later round verifies it,
+    the start is kept. A render shares the query's viewpoint, so a true pose finds many more."""
+    converged_m: float = 0.02
+    converged_deg: float = 0.2
+    """Stop once a verified round moves the pose less than both."""
+
+
+@dataclass(frozen=True)
+class RefineResult:
+    """`c2w_cv [4, 4]`: the pose of the last verified round, the start when none was verified
+    (`refined` False). `rounds`: per round run, its inliers, correspondences, how far it moved the
+    pose and, for a round that did not, why."""
+
+    c2w_cv: np.ndarray
+    refined: bool
+    num_inliers: int
+    num_correspondences: int
+    rounds: list[dict]
+
+    @property
+    def inlier_share(self) -> float:
+        return self.num_inliers / max(1, self.num_correspondences)
+
+
+def refine_pose(query_image: np.ndarray, K: np.ndarray, c2w_init: np.ndarray, render: Renderer, matcher: Matcher,
+                config: RefineConfig = RefineConfig(), pnp: PnPConfig = PnPConfig()) -> RefineResult:  # fmt: skip
+    """Refine `c2w_init [4, 4]` (camera-to-submap) of `query_image [H, W, 3]` with intrinsics
+    `K [3, 3]` against the Gaussians that `render` draws, each round rendering at the query's own
+    size and intrinsics, matching with `matcher` and solving with `pnp`'s RANSAC settings (the PnP
+    baseline's). Never raises on a failed round: the result keeps the last verified pose."""
+    h, w = query_image.shape[:2]
+    K = np.asarray(K, np.float64)
+    start = c2w = np.asarray(c2w_init, np.float64)
+    rounds: list[dict] = []
+    verified: Optional[tuple[np.ndarray, int, int]] = None
+    for _ in range(config.rounds):
+        rgb, depth = render(c2w, K, w, h)
+        res = estimate_pose_pnp(query_image, K, [Reference(rgb, K, c2w, depth)], pnp, matcher)
+        row = {"inliers": res.num_inliers, "correspondences": res.num_correspondences, "shift_m": None,
+               "rotation_deg": None, "verified": False, "failure": res.failure or ""}  # fmt: skip
+        rounds.append(row)
+        if not res.ok:
+            break
+        row["shift_m"] = float(np.linalg.norm(res.c2w_cv[:3, 3] - c2w[:3, 3]))
+        row["rotation_deg"] = float(rotation_angle_deg(res.c2w_cv[:3, :3], c2w[:3, :3]))
+        c2w = res.c2w_cv
+        if res.num_inliers >= config.min_inliers:
+            row["verified"] = True
+            verified = (c2w, res.num_inliers, res.num_correspondences)
+            if row["shift_m"] < config.converged_m and row["rotation_deg"] < config.converged_deg:
+                break
+    if verified is None:
+        return RefineResult(start, False, 0, 0, rounds)
+    return RefineResult(*verified[:1], True, *verified[1:], rounds)
