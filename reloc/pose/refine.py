@@ -13,7 +13,7 @@ Frames: submap frame in metres; cameras in OpenCV axes; `c2w_cv` is camera-to-su
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Callable, Optional
 
 import numpy as np
