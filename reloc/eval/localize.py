@@ -175,8 +175,10 @@ def evaluate(map_root: Path, retrieval: Path, run_folders: list[Path], out: Path
     """Run (or resume) the evaluation; returns every record of `out/results.jsonl`. `submaps`: the
     loaded runs to use (and share with `render_panels`), by default loaded from `run_folders`."""
     out.mkdir(parents=True, exist_ok=True)
-    settings = {"map": str(Path(map_root).resolve()), "retrieval": str(Path(retrieval).resolve()),
-                "config": json.loads(json.dumps(asdict(cfg), default=str))}  # fmt: skip
+    config = json.loads(json.dumps(asdict(cfg), default=str))
+    if not any(m.endswith("-refined") for m in cfg.methods):
+        del config["refine"]  # unused, so it neither splits evaluations nor refuses ones from before it existed
+    settings = {"map": str(Path(map_root).resolve()), "retrieval": str(Path(retrieval).resolve()), "config": config}
     settings_path = out / "eval_config.json"
     if settings_path.is_file() and json.loads(settings_path.read_text()) != settings:
         raise ValueError(f"{out}: holds an evaluation with other settings ({settings_path}); use another --out")

@@ -37,7 +37,7 @@ from regsplatfacto.geometry import c2w_cv_from_gl, w2c_cv_from_c2w_cv
 from regsplatfacto.losses import project
 from reloc.pose.backbone import Backbone, PatchFeatures
 from reloc.pose.novel_views import NovelViewConfig, render_novel_views
-from reloc.pose.rays import RayConfig, RaySet, cast_rays
+from reloc.pose.rays import RaySet, cast_rays
 from reloc.pose.scene import GaussianScene
 from reloc.pose.sixdgs import SixDGS, SixDGSConfig
 
