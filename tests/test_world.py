@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import subprocess
 import sys
 
@@ -178,3 +179,20 @@ def test_manifest_labels_real_and_synthetic_parts(tiny_world):
     assert m["versions"]["open3d"] and m["albedo"]["high_frequency"].startswith("scikit-image")
     assert m["counts"]["submaps"] == 3 and m["counts"]["keyframes"] == 24
     assert (tiny_world / "overview.png").stat().st_size > 10_000
+
+
+def test_volcano_dem_read_in_parallel_without_touching_home(tmp_path):
+    """R's `volcano` (87x61 posts, 94-195 m), loaded by three processes at once with an empty HOME, as
+    parallel tests on a fresh machine do: each reads the same heights, and HOME stays empty
+    (importing pydataset would unpack its archive there, and concurrent unpacking races)."""
+    home = tmp_path / "home"
+    home.mkdir()
+    code = ("from reloc.world.terrain import load_dem; z = load_dem('volcano').z; "
+            "print(z.shape, z.min(), z.max(), z.sum())")
+    procs = [subprocess.Popen([sys.executable, "-c", code], env=dict(os.environ, HOME=str(home)), text=True,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE) for _ in range(3)]  # fmt: skip
+    outs = [p.communicate(timeout=120) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0, 0], outs
+    assert len({out for out, _ in outs}) == 1
+    assert outs[0][0].startswith("(61, 87) 94.0 195.0")  # transposed to rows = south→north
+    assert list(home.iterdir()) == []

@@ -1,17 +1,20 @@
-"""`reloc-demo --out DIR`: the whole pipeline on the CPU, end to end, in a few minutes — the
-README's main job. Each stage is the command a user would run, printed before it runs, with its
+"""`reloc-demo --out DIR`: the whole pipeline, end to end: by default on the CPU in a few minutes,
+the README's main job. Each stage is the command a user would run, printed before it runs, with its
 outputs under DIR; a stage whose outputs exist is skipped, so a rerun resumes.
 
-1. `reloc-synth small` (or `--world DIR`, an existing map) and `reloc-validate`;
+1. `reloc-synth small` (or another --preset, or `--world DIR`, an existing map) and `reloc-validate`;
 2. `reloc-mvs` plane-sweep priors for the submaps to train;
-3. `ns-train` of the photometric baseline and the full method on them, with a CPU-sized schedule;
+3. `ns-train` of the photometric baseline and the full method on them (or --methods), with a
+   CPU-sized schedule (or the paper's: --schedule paper);
 4. `reloc-recon` (Table I), `reloc-index` + `reloc-retrieve` (candidate submaps per query);
-5. `reloc-eval` (6DGS in both modes and PnP, CPU-sized 6DGS modules trained on the way) over the
-   queries relevant to the trained submaps; then the recall table and DIR/eval/report.md.
+5. `reloc-eval` (6DGS in both modes and PnP, 6DGS modules trained on the way) over the queries
+   relevant to the trained submaps; then the recall table and DIR/eval/report.md.
 
 Only the trained submaps can be localized against, so the evaluation keeps the queries that
 overlap one of them (written to DIR/queries_eval.json); a query whose retrieval misses it still
-counts as a failure. Stage timings go to DIR/demo.json.
+counts as a failure. Stage timings and the settings go to DIR/demo.json. Other experiments are
+config files: `reloc-demo --config configs/demo/ablation_cpu.yaml` (Table I's six variants on the
+CPU), `configs/demo/s3li_gpu.yaml` (the paper's setting on a GPU).
 """
 
 from __future__ import annotations
@@ -21,35 +24,44 @@ import shutil
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Optional
+from typing import Literal, Optional
 
-import tyro
 from rich.console import Console
 from rich.table import Table
 
 from regsplatfacto.data.submap import SubmapFormatError
+from reloc.cli import config_file
 from reloc.mapdata import load_map
+from reloc.retrieval.descriptors import DEFAULT_DESCRIPTOR, DescriptorName
 
-def train_args(steps: int) -> list[str]:
-    """A CPU-sized ns-train schedule: full resolution from the start; refinement, SH growth and the
-    Chamfer ramp compressed to `steps` (the paper's 2k→8k ramp over 20k steps, scaled)."""
-    return ["--vis", "tensorboard", "--max-num-iterations", str(steps), "--steps-per-eval-image", "0",
-            "--steps-per-eval-all-images", "0", "--steps-per-eval-batch", "0",
-            "--pipeline.model.num-downscales", "0", "--pipeline.model.warmup-length", str(steps // 5),
+
+def train_args(steps: int, schedule: Literal["scaled", "paper"] = "scaled") -> list[str]:
+    """ns-train options for `steps` steps. `scaled`: CPU-sized, full resolution from the start;
+    refinement, SH growth and the Chamfer ramp compressed to `steps` (the paper's 2k→8k ramp over
+    20k steps, scaled). `paper`: the methods' own schedule (the paper's, for 20,000 steps)."""
+    common = ["--vis", "tensorboard", "--max-num-iterations", str(steps), "--steps-per-eval-image", "0",
+              "--steps-per-eval-all-images", "0", "--steps-per-eval-batch", "0"]  # fmt: skip
+    if schedule == "paper":
+        return common
+    return [*common, "--pipeline.model.num-downscales", "0", "--pipeline.model.warmup-length", str(steps // 5),
             "--pipeline.model.refine-every", str(max(1, steps // 10)),
             "--pipeline.model.sh-degree-interval", str(steps // 5),
             "--pipeline.model.chamfer-start", str(steps // 10), "--pipeline.model.chamfer-end", str(2 * steps // 5),
             "--pipeline.model.num-random", "20000"]  # fmt: skip
 
 
-def sixdgs_args(steps: int) -> list[str]:
-    """CPU-sized 6DGS modules (the defaults are the paper's, sized for a GPU). 20 Ellicell cells
-    instead of the paper's 50 keep the demo's evaluation at ~2.7 min instead of ~5.7 min
-    (docs/benchmarks.md compares the two)."""
-    return ["--eval.sixdgs.width", "128", "--eval.sixdgs.rays.cells", "20", "--eval.sixdgs.rays.max-gaussians", "800",
-            "--eval.sixdgs.short-side", "192", "--eval.sixdgs-train.steps", str(steps), "--eval.sixdgs-train.batch", "4"]  # fmt: skip
+def sixdgs_args(steps: int, size: Literal["cpu", "paper"] = "cpu") -> list[str]:
+    """reloc-eval options for the 6DGS modules trained on the way. `paper`: the module's defaults
+    (the paper's, sized for a GPU). `cpu`: 20 Ellicell cells instead of the paper's 50 keep the
+    demo's evaluation at ~2.7 min instead of ~5.7 min (docs/benchmarks.md compares the two)."""
+    args = ["--eval.sixdgs-train.steps", str(steps)]
+    if size == "paper":
+        return args
+    return [*args, "--eval.sixdgs.width", "128", "--eval.sixdgs.rays.cells", "20",
+            "--eval.sixdgs.rays.max-gaussians", "800", "--eval.sixdgs.short-side", "192",
+            "--eval.sixdgs-train.batch", "4"]  # fmt: skip
 
 
 @dataclass
@@ -57,19 +69,48 @@ class DemoCommand:
     out: Path = Path("outputs/demo")
     """Everything the demo writes (the world too, unless --world)."""
     world: Optional[Path] = None
-    """Run on this existing map folder instead of generating the `small` world into OUT/world."""
+    """Run on this existing map folder instead of generating the --preset world into OUT/world."""
+    preset: str = "small"
+    """The reloc-synth preset generated when --world is not given."""
     submaps: Optional[list[str]] = None
     """Submaps to train and localize against (default: the one most queries overlap)."""
     methods: list[str] = field(default_factory=lambda: ["regsplatfacto-photo", "regsplatfacto"])
     """ns-train methods to train and compare."""
     steps: int = 300
     """Training steps per method and submap."""
+    schedule: Literal["scaled", "paper"] = "scaled"
+    """scaled: the paper's schedule compressed to --steps at full resolution (CPU-sized); paper: the methods' own."""
     sixdgs_steps: int = 200
     """Training steps of each 6DGS module."""
+    sixdgs_size: Literal["cpu", "paper"] = "cpu"
+    """cpu: a smaller 6DGS module (width 128, 20 cells, 800 Gaussians, 192 px); paper: the module's defaults."""
+    descriptor: DescriptorName = DEFAULT_DESCRIPTOR
+    """reloc-index's global descriptor (salad needs your dino_salad.ckpt)."""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """Where training, MVS, descriptors and evaluation run (auto: CUDA when there is a GPU)."""
     top_k: int = 3
     """Candidate submaps per query."""
     panels: int = 3
     """Qualitative panels per (method, pose estimator)."""
+
+    def torch_device(self) -> str:
+        if self.device != "auto":
+            return self.device
+        import torch
+
+        return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def train_command(cmd: DemoCommand, method: str, data: Path, runs: Path, device: str) -> list[str]:
+    """ns-train's arguments for one method on one submap folder, its run written under `runs`."""
+    return [method, "--output-dir", str(runs), "--machine.device-type", device, *train_args(cmd.steps, cmd.schedule),
+            "metric-submap", "--data", str(data)]  # fmt: skip
+
+
+def eval_options(cmd: DemoCommand, device: str) -> list[str]:
+    """reloc-eval's `--eval.*` options: candidates, device, and the 6DGS modules trained on the way."""
+    return ["--eval.top-k", str(cmd.top_k), "--eval.device", device, "--eval.train-missing",
+            *sixdgs_args(cmd.sixdgs_steps, cmd.sixdgs_size)]  # fmt: skip
 
 
 class StageError(RuntimeError):
@@ -132,9 +173,9 @@ def run_demo(cmd: DemoCommand, console: Console) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     stages = Stages(console)
     start = time.perf_counter()
-    world = cmd.world or out / "world"
+    world, device = cmd.world or out / "world", cmd.torch_device()
     if cmd.world is None:
-        stages.run("world", [_tool("reloc-synth"), "small", "--out", str(world)], done=world / "manifest.json")
+        stages.run("world", [_tool("reloc-synth"), cmd.preset, "--out", str(world)], done=world / "manifest.json")
     elif not (world / "map.json").is_file():
         raise StageError(f"--world {world}: holds no map.json")
     stages.run("validate", [_tool("reloc-validate"), str(world)])
@@ -145,31 +186,31 @@ def run_demo(cmd: DemoCommand, console: Console) -> dict:
         raise StageError(f"--submaps {sorted(unknown)} are not in {world / 'map.json'} (it has {names})")
     console.print(f"training and localizing against {', '.join(submaps)}")
 
-    stages.run("mvs", [_tool("reloc-mvs"), "--map", str(world), "--submaps", *submaps, "--out", str(out / "mvs.json")],
-               done=out / "mvs.json")  # fmt: skip
+    stages.run("mvs", [_tool("reloc-mvs"), "--map", str(world), "--submaps", *submaps, "--out", str(out / "mvs.json"),
+                       "--planesweep.device", device], done=out / "mvs.json")  # fmt: skip
     runs = out / "runs"
     for s in submaps:
         for m in cmd.methods:
             existing = sorted((runs / s / m).glob("*/nerfstudio_models/*.ckpt"))
-            stages.run(f"train {m} {s}", [_tool("ns-train"), m, "--output-dir", str(runs), *train_args(cmd.steps),
-                                          "metric-submap", "--data", str(world / s)],
+            stages.run(f"train {m} {s}", [_tool("ns-train"), *train_command(cmd, m, world / s, runs, device)],
                        done=existing[-1] if existing else None)  # fmt: skip
     configs = [str(p) for s in submaps for m in cmd.methods for p in sorted((runs / s / m).glob("*/config.yml"))[-1:]]
     stages.run("recon", [_tool("reloc-recon"), "--checkpoints", *configs, "--out", str(out / "recon.json")],
                done=out / "recon.json")  # fmt: skip
-    stages.run("index", [_tool("reloc-index"), "--map", str(world), "--out", str(out / "index")],
+    stages.run("index", [_tool("reloc-index"), "--map", str(world), "--out", str(out / "index"),
+                         "--descriptor", cmd.descriptor, "--device", device],
                done=out / "index" / "index.faiss")  # fmt: skip
     stages.run("retrieve", [_tool("reloc-retrieve"), "--map", str(world), "--queries", str(world / "queries.json"),
-                            "--index", str(out / "index"), "--out", str(out / "retrieval.json")],
+                            "--index", str(out / "index"), "--out", str(out / "retrieval.json"), "--device", device],
                done=out / "retrieval.json")  # fmt: skip
     n_eval = write_eval_queries(world / "queries.json", submaps, out / "queries_eval.json")
     stages.run("eval", [_tool("reloc-eval"), "--map", str(world), "--retrieval", str(out / "retrieval.json"),
                         "--runs", str(runs), "--out", str(out / "eval"), "--queries", str(out / "queries_eval.json"),
                         "--variants", *cmd.methods, "--recon", str(out / "recon.json"), "--panels", str(cmd.panels),
-                        "--eval.top-k", str(cmd.top_k), "--eval.train-missing", *sixdgs_args(cmd.sixdgs_steps)])  # fmt: skip
-    record = {"world": str(world), "submaps": submaps, "methods": cmd.methods, "steps": cmd.steps,
-              "eval_queries": n_eval, "stage_seconds": stages.timings,
-              "seconds": round(time.perf_counter() - start, 1)}  # fmt: skip
+                        *eval_options(cmd, device)])  # fmt: skip
+    record = {"world": str(world), "submaps": submaps, "methods": cmd.methods, "steps": cmd.steps, "device": device,
+              "eval_queries": n_eval, "stage_seconds": stages.timings, "seconds": round(time.perf_counter() - start, 1),
+              "settings": json.loads(json.dumps(asdict(cmd), default=str))}  # fmt: skip
     (out / "demo.json").write_text(json.dumps(record, indent=1) + "\n")
     return record
 
@@ -193,7 +234,7 @@ def results_table(summary: dict) -> Table:
 
 
 def main() -> None:
-    cmd = tyro.cli(DemoCommand, description=__doc__)
+    cmd = config_file.cli(DemoCommand, __doc__)
     console = Console()
     try:
         record = run_demo(cmd, console)

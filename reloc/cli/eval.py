@@ -12,11 +12,11 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import tyro
 from rich.console import Console
 from rich.table import Table
 
 from regsplatfacto.data.submap import SubmapFormatError
+from reloc.cli import config_file
 from reloc.eval.localize import EvalConfig, TrainedSubmaps, evaluate
 from reloc.eval.panels import render_panels
 from reloc.eval.report import write_outputs
@@ -44,7 +44,7 @@ class EvalCommand:
 
 
 def main() -> None:
-    cmd = tyro.cli(EvalCommand, description=__doc__)
+    cmd = config_file.cli(EvalCommand, __doc__)
     console = Console()
     try:
         recon = None

@@ -7,10 +7,10 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import tyro
 from rich.console import Console
 
 from regsplatfacto.data.submap import SubmapFormatError
+from reloc.cli import config_file
 from reloc.retrieval.descriptors import DEFAULT_DESCRIPTOR, DescriptorName, make_descriptor
 from reloc.retrieval.index import IndexConfig
 from reloc.retrieval.mapindex import default_index_dir, index_map
@@ -36,7 +36,7 @@ class IndexCommand:
 
 
 def main() -> None:
-    cmd = tyro.cli(IndexCommand, description=__doc__)
+    cmd = config_file.cli(IndexCommand, __doc__)
     console = Console()
     out = cmd.out or default_index_dir(cmd.map, cmd.descriptor)
     try:

@@ -12,12 +12,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Optional
 
-import tyro
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
 from regsplatfacto.data.submap import TRANSFORMS, SubmapFormatError
+from reloc.cli import config_file
 from reloc.eval.depth import DepthErrors
 from reloc.mapdata import load_map
 from reloc.mvs.consistency import ConsistencyConfig
@@ -79,7 +79,7 @@ def _fmt(x, spec: str) -> str:
 
 
 def main() -> None:
-    cmd = tyro.cli(MVSCommand, description=__doc__)
+    cmd = config_file.cli(MVSCommand, __doc__)
     console = Console(width=max(Console().width, 120))
     try:
         dirs = _submap_dirs(cmd)

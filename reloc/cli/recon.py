@@ -8,12 +8,12 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-import tyro
 from rich.console import Console
 from rich.progress import track
 from rich.table import Table
 
 from reloc.checkpoints import load_pipeline
+from reloc.cli import config_file
 from reloc.eval.recon import reconstruction_metrics
 from reloc.eval.table_i import table_i_rows
 
@@ -38,7 +38,7 @@ def table_i(results: dict) -> Table:
 
 
 def main() -> None:
-    cmd = tyro.cli(ReconCommand, description=__doc__)
+    cmd = config_file.cli(ReconCommand, __doc__)
     results = {}
     for path in track(cmd.checkpoints, description="evaluating checkpoints"):
         config, pipeline, step = load_pipeline(path)

@@ -9,11 +9,11 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-import tyro
 from rich.console import Console
 from rich.table import Table
 
 from regsplatfacto.data.submap import SubmapFormatError
+from reloc.cli import config_file
 from reloc.mapdata import load_map, load_queries
 from reloc.retrieval.descriptors import DEFAULT_DESCRIPTOR, DescriptorName, make_descriptor
 from reloc.retrieval.index import FrameIndex, IndexFormatError
@@ -67,7 +67,7 @@ def summary_table(summary: dict, title: str) -> Table:
 
 
 def main() -> None:
-    cmd = tyro.cli(RetrieveCommand, description=__doc__)
+    cmd = config_file.cli(RetrieveCommand, __doc__)
     console = Console()
     folder = cmd.index or default_index_dir(cmd.map, cmd.descriptor)
     try:

@@ -8,10 +8,10 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import tyro
 from rich.console import Console
 
 from regsplatfacto.data.submap import SubmapFormatError
+from reloc.cli import config_file
 from reloc.pose.backbone import make_backbone
 from reloc.pose.scene import GaussianScene
 from reloc.pose.sixdgs import SixDGSConfig
@@ -34,7 +34,7 @@ class SixDGSCommand:
 
 
 def main() -> None:
-    cmd = tyro.cli(SixDGSCommand, description=__doc__)
+    cmd = config_file.cli(SixDGSCommand, __doc__)
     console = Console()
     try:
         from reloc.checkpoints import load_pipeline
