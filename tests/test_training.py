@@ -238,6 +238,11 @@ def test_render_at_a_pose_is_the_keyframe_render(runs):
     assert expected.std() > 0.02  # a real image, not a blank one
     np.testing.assert_allclose(depth, expected_depth, rtol=1e-5, atol=1e-5)
     assert (depth > 0).mean() > 0.5  # a terrain view: mostly opaque, in metres
+    # PnP's reference of that keyframe: the same depth, rendered once and shared read-only.
+    ref = sm.reference(Path(sm.pipeline.datamanager.train_dataset.image_filenames[2]).stem)
+    np.testing.assert_allclose(ref.depth, expected_depth, rtol=1e-5, atol=1e-5)
+    assert sm.reference(Path(sm.pipeline.datamanager.train_dataset.image_filenames[2]).stem) is ref
+    assert not ref.depth.flags.writeable and not ref.image.flags.writeable
 
 
 def test_reloc_eval_end_to_end(runs, metrics, tmp_path):

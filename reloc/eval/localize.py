@@ -13,6 +13,7 @@ from __future__ import annotations
 import functools
 import json
 import time
+from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Iterator, Optional
@@ -74,6 +75,10 @@ def find_runs(folders: list[Path]) -> dict[tuple[str, str], Path]:
     return runs
 
 
+REFERENCES_KEPT = 16
+"""Keyframe references (image + rendered depth) kept per trained submap."""
+
+
 class TrainedSubmap:
     """One trained (submap, variant): the pipeline, its keyframe cameras and the 6DGS module, loaded once."""
 
@@ -84,7 +89,7 @@ class TrainedSubmap:
         _, self.pipeline, self.step = load_pipeline(run)
         self.pipeline.to(cfg.device)
         self._sixdgs = None
-        self._depth: dict[str, np.ndarray] = {}
+        self._references: OrderedDict[str, Reference] = OrderedDict()
 
     def sixdgs(self):
         if self._sixdgs is None:
@@ -124,7 +129,20 @@ class TrainedSubmap:
         return self._render(cam)
 
     def reference(self, frame: str) -> Reference:
-        """Keyframe `frame` with the depth rendered from the Gaussians at its pose."""
+        """Keyframe `frame` with the depth rendered from the Gaussians at its pose, read-only. The
+        last REFERENCES_KEPT are kept: queries along a pass retrieve the same keyframes, and
+        rendering their depth was half of PnP's time per query on the CPU."""
+        if frame in self._references:
+            self._references.move_to_end(frame)
+            return self._references[frame]
+        ref = self._references[frame] = self._reference(frame)
+        for array in ref:
+            array.setflags(write=False)
+        if len(self._references) > REFERENCES_KEPT:
+            self._references.popitem(last=False)
+        return ref
+
+    def _reference(self, frame: str) -> Reference:
         dm = self.pipeline.datamanager
         for dataset in (dm.train_dataset, dm.eval_dataset):
             names = [Path(p).stem for p in dataset.image_filenames]
@@ -196,7 +214,8 @@ def evaluate(map_root: Path, retrieval: Path, run_folders: list[Path], out: Path
         raise ValueError(f"{retrieval}: has no candidates for queries {missing[:5]}; rerun reloc-retrieve on them")
     variants = variants or submaps.variants
     results_path = out / "results.jsonl"
-    done = {(r["variant"], r["method"], r["query"]) for r in _records(results_path)}
+    # Candidates per (variant, method, query), done or made now: a refined method starts from its base's.
+    done = {(r["variant"], r["method"], r["query"]): r["candidates"] for r in _records(results_path)}
     todo = [(v, m, q) for v in variants for m in cfg.methods for q in queries if (v, m, q) not in done]
     # Built once, if used; the keyframes' features are extracted once, not once per query.
     matcher = functools.cache(lambda: CachingMatcher(make_matcher(cfg.pnp.matcher, **cfg.pnp.matcher_kwargs)))
@@ -204,9 +223,11 @@ def evaluate(map_root: Path, retrieval: Path, run_folders: list[Path], out: Path
         task = bar.add_task("relocalizing", total=len(todo))
         for variant, method, qname in todo:
             q = queries[qname]
+            coarse = done.get((variant, method.removesuffix("-refined"), qname)) if method.endswith("-refined") else None
+            candidates = _localize(q, by_query[qname], variant, method, submaps, matcher, cfg, coarse)
+            done[(variant, method, qname)] = candidates
             record = {"variant": variant, "method": method, "query": qname, "revisit": q.revisit,
-                      "relevant_submaps": list(q.relevant_submaps),
-                      "candidates": _localize(q, by_query[qname], variant, method, submaps, matcher, cfg)}  # fmt: skip
+                      "relevant_submaps": list(q.relevant_submaps), "candidates": candidates}  # fmt: skip
             sink.write(json.dumps(record) + "\n")
             sink.flush()
             bar.advance(task)
@@ -214,10 +235,14 @@ def evaluate(map_root: Path, retrieval: Path, run_folders: list[Path], out: Path
 
 
 def _localize(q: Query, retrieved: dict, variant: str, method: str, submaps: TrainedSubmaps, matcher,
-              cfg: EvalConfig) -> list[dict]:  # fmt: skip
+              cfg: EvalConfig, coarse: Optional[list[dict]] = None) -> list[dict]:  # fmt: skip
+    """One record's candidates. `coarse`: for a `-refined` method, its base method's candidates of
+    this query when this evaluation has them; their estimates are refined instead of made again."""
     image = np.asarray(Image.open(q.image_path).convert("RGB"))
     K = q.intrinsics.K()
     gt = c2w_cv_from_gl(q.c2w_gl_world)
+    base = method.removesuffix("-refined")
+    known = {row["submap"]: row for row in coarse or [] if row["ms"] is not None}
     rows = []
     for cand in retrieved["candidates"][: cfg.top_k]:
         row = {"rank": cand["rank"], "submap": cand["submap"], "relevant": cand["submap"] in q.relevant_submaps,
@@ -229,22 +254,18 @@ def _localize(q: Query, retrieved: dict, variant: str, method: str, submaps: Tra
             rows.append(row)
             continue
         start = time.perf_counter()
-        base = method.removesuffix("-refined")
-        if base.startswith("6dgs"):
-            model, backbone = sm.sixdgs()
-            est = estimate_pose(model, backbone(image[None]), torch.tensor(K, device=cfg.device), base.split("-")[1])
-            ok, c2w, conf, failure = est.ok, est.c2w_cv, est.confidence, est.failure
+        if cand["submap"] in known:
+            prior = known[cand["submap"]]
+            ok, conf, failure, spent_ms = prior["ok"], prior["confidence"], prior["failure"], prior["ms"]
+            c2w = np.asarray(prior["c2w_cv"], np.float64) if ok else None
         else:
-            frames = [f["frame"] for f in retrieved["top_frames"] if f["submap"] == cand["submap"]][: cfg.pnp_references]
-            frames = frames or [cand["best_frame"]]
-            res = estimate_pose_pnp(image, K, [sm.reference(f) for f in frames], cfg.pnp, matcher())
-            ok, c2w, failure = res.ok, res.c2w_cv, res.failure or ""
-            conf = res.num_inliers / max(1, res.num_correspondences) if ok else 0.0
+            ok, c2w, conf, failure = _estimate(image, K, base, cand, retrieved, sm, matcher, cfg)
+            spent_ms = 0.0
         if ok and base != method:
             ref = refine_pose(image, K, c2w, sm.render, matcher(), cfg.refine, cfg.pnp)
             # A pose its render verified outranks every unverified one (the methods' confidences are <= 1).
             c2w, conf, row["refine"] = ref.c2w_cv, (1.0 + ref.inlier_share if ref.refined else conf), ref.rounds
-        row["ms"] = 1e3 * (time.perf_counter() - start)
+        row["ms"] = spent_ms + 1e3 * (time.perf_counter() - start)  # a refined method's time includes its base's
         if ok:
             t, r = pose_errors(c2w, sm.entry.T_world_submap, gt)
             row.update(ok=True, t_err_m=t, r_err_deg=r, confidence=float(conf), c2w_cv=np.asarray(c2w).tolist())
@@ -252,3 +273,16 @@ def _localize(q: Query, retrieved: dict, variant: str, method: str, submaps: Tra
             row["failure"] = failure
         rows.append(row)
     return rows
+
+
+def _estimate(image: np.ndarray, K: np.ndarray, method: str, cand: dict, retrieved: dict, sm: TrainedSubmap,
+              matcher, cfg: EvalConfig) -> tuple[bool, Optional[np.ndarray], float, str]:  # fmt: skip
+    """`(ok, c2w_cv [4, 4] in the candidate submap's frame, confidence, failure)` of one base method."""
+    if method.startswith("6dgs"):
+        model, backbone = sm.sixdgs()
+        est = estimate_pose(model, backbone(image[None]), torch.tensor(K, device=cfg.device), method.split("-")[1])
+        return est.ok, est.c2w_cv, est.confidence, est.failure
+    frames = [f["frame"] for f in retrieved["top_frames"] if f["submap"] == cand["submap"]][: cfg.pnp_references]
+    res = estimate_pose_pnp(image, K, [sm.reference(f) for f in frames or [cand["best_frame"]]], cfg.pnp, matcher())
+    conf = res.num_inliers / max(1, res.num_correspondences) if res.ok else 0.0
+    return res.ok, res.c2w_cv, conf, res.failure or ""
