@@ -4,7 +4,8 @@
 # 37 submaps of 40 m): the methods' own 20,000-step schedule, the paper-sized 6DGS module
 # (1,500 steps), everything on CUDA. Two submaps to start with; list more under `submaps` for the
 # full benchmark. One 20k-step regsplatfacto run took 4 min 46 s on an H200 (docs/benchmarks.md),
-# so the twelve trainings here take about an hour.
+# so the twelve trainings here take about an hour. The paper retrieves with SALAD: add
+# `descriptor: salad` when dino_salad.ckpt is in $RELOC_SALAD_WEIGHTS or the torch hub cache.
 out: outputs/s3li_gpu
 preset: s3li
 submaps: [submap_010, submap_018]
