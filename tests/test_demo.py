@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from reloc.cli.demo import StageError, pick_submaps, write_eval_queries
+from reloc.cli.demo import DemoCommand, StageError, pick_submaps, run_demo, write_eval_queries
 
 BIN = Path(sys.executable).parent
 ENV = dict(os.environ, TORCH_COMPILE_DISABLE="1", COLUMNS="200")
@@ -31,6 +31,14 @@ def test_pick_submaps_and_eval_subset(tmp_path):
     assert [q["name"] for q in subset["queries"]] == ["b", "c"] and subset["frame"] == "world"
     with pytest.raises(StageError, match="no query lists any of"):
         write_eval_queries(queries, ["s3"], tmp_path / "none.json")
+
+
+def test_unknown_method_fails_before_any_stage(tmp_path):
+    out = tmp_path / "demo"
+    message = r"--methods \['regsplatfacto-fotometric'\]: not ns-train methods; .*regsplatfacto-photo"
+    with pytest.raises(StageError, match=message):
+        run_demo(DemoCommand(out=out, methods=["regsplatfacto", "regsplatfacto-fotometric"]), console=None)
+    assert not out.exists()
 
 
 def test_demo_end_to_end(tiny_world, tmp_path):

@@ -127,6 +127,16 @@ def _tool(name: str) -> str:
     return found
 
 
+def check_methods(methods: list[str]) -> None:
+    """Fail before any stage runs when a method is not an ns-train method (a typo in --methods or in
+    a config file would otherwise surface only after the world and MVS stages)."""
+    from nerfstudio.configs.method_configs import all_methods  # ns-train's registry, plugins included
+
+    unknown = [m for m in methods if m not in all_methods]
+    if unknown:
+        raise StageError(f"--methods {unknown}: not ns-train methods; these are: {', '.join(sorted(all_methods))}")
+
+
 def pick_submaps(queries_file: Path, count: int = 1) -> list[str]:
     """The `count` submaps relevant to the most queries (ties: the first by name)."""
     votes: dict[str, int] = {}
@@ -169,6 +179,7 @@ class Stages:
 
 
 def run_demo(cmd: DemoCommand, console: Console) -> dict:
+    check_methods(cmd.methods)
     out = cmd.out
     out.mkdir(parents=True, exist_ok=True)
     stages = Stages(console)
