@@ -11,6 +11,7 @@ line's. `reloc-synth` has presets instead (reloc/world/config.py).
 from __future__ import annotations
 
 import dataclasses
+import sys
 import typing
 from pathlib import Path
 from typing import Any, Sequence, TypeVar
@@ -86,8 +87,6 @@ def split_config_flags(argv: Sequence[str]) -> tuple[list[Path], list[str]]:
 
 def cli(cls: type[T], description: str, args: Sequence[str] | None = None) -> T:
     """`tyro.cli(cls)` with `--config FILE.yaml` (see the module's docstring). `args`: default sys.argv[1:]."""
-    import sys
-
     try:
         files, rest = split_config_flags(sys.argv[1:] if args is None else args)
         from_files = [a for f in files for a in config_args(f, cls)]
