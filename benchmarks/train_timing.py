@@ -177,6 +177,7 @@ def run(method: str, data: Path, steps: int, out: Path, overrides: list[str], co
     from reloc.eval.recon import reconstruction_metrics
 
     config = build_config(method, data, steps, out, overrides, common)
+    settings = {"set": [] if method == "splatfacto" else list(overrides), "set_all": list(common)}  # as applied
     config.set_timestamp()
     config.save_config()
     torch.manual_seed(config.machine.seed)
@@ -212,7 +213,7 @@ def run(method: str, data: Path, steps: int, out: Path, overrides: list[str], co
             block_ms.append(float("nan") if mark["profiled"] else 1e3 * (now - mark["t"]) / BLOCK)
             mark["t"], mark["profiled"] = now, False
             if partial is not None and mark["n"] % 1000 == 0:  # survives a run cut short by a time limit
-                partial.write_text(json.dumps({"method": method, "steps_done": mark["n"], **_summary(block_ms),
+                partial.write_text(json.dumps({"method": method, "steps_done": mark["n"], **settings, **_summary(block_ms),
                                                "gaussians": int(trainer.pipeline.model.means.shape[0])}))  # fmt: skip
         return result
 
@@ -234,7 +235,7 @@ def run(method: str, data: Path, steps: int, out: Path, overrides: list[str], co
         pstats.Stats(prof).sort_stats("tottime").print_stats(25)
     wall = time.perf_counter() - t0
     result = {
-        "method": method, "steps": steps, "wall_s": wall, **_summary(block_ms),
+        "method": method, "steps": steps, **settings, "wall_s": wall, **_summary(block_ms),
         "peak_gpu_mem_gib": torch.cuda.max_memory_allocated() / 2**30 if cuda else None,
         "config": str(config.get_base_dir() / "config.yml"),
     }  # fmt: skip
