@@ -4,7 +4,7 @@ carry to the GPU machine; unpack it there as a one-submap world.
     python -m benchmarks.gpu.bundle pack WORLD submap_010 .gpu/bench/submap_010
     python -m benchmarks.gpu.bundle unpack .gpu/bench/submap_010 /tmp/world    # -> /tmp/world/submap_010
 
-Packing keeps the submap's images, LiDAR and transforms.json, and stores its exact depth as 16-bit
+Packing keeps the submap's images, LiDAR and transforms.json (without links to MVS priors), and stores its exact depth as 16-bit
 PNG millimetres (48 KB instead of 1.4 MB a frame at 688x512). It also keeps the submap's entry of
 map.json and the queries whose `relevant_submaps` name it (images only; their relevance list cut
 to this submap). Unpacking restores float32 depth (1 mm steps), writes oracle MVS priors from it
@@ -31,6 +31,8 @@ def pack(world: Path, submap: str, dst: Path) -> None:
     meta = json.loads((src / "transforms.json").read_text())
     (dst / "depth_mm").mkdir(exist_ok=True)
     for f in meta["frames"]:
+        # MVS priors linked by reloc-mvs are not packed: unpacking writes oracle priors in their place.
+        f.pop("depth_file_path", None), f.pop("normal_file_path", None)
         depth = np.load(src / f.pop("gt_depth_file_path"))
         name = Path(f["file_path"]).stem
         Image.fromarray(np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)).save(dst / "depth_mm" / f"{name}.png")

@@ -3,7 +3,8 @@
 # repository root on the device machine (docs/benchmarks.md, "Running the GPU benchmarks").
 #   build          gsplat's JIT build, timed; the .so goes to $OUT (save it as .gpu/gsplat_cuda.so)
 #   parity         benchmarks.raster_gpu_parity
-#   sixdgs-demo    benchmarks.sixdgs_pose on the demo module carried in .gpu6/
+#   sixdgs-demo    benchmarks.sixdgs_pose on the demo module carried in .gpu6/ (effnet_lite0.pt, and the
+#                  demo world's submap_000 packed by benchmarks/gpu/bundle.py as .gpu6/bundle)
 #   train METHOD   benchmarks.train_timing, $STEPS (20000) steps with Table I, extra args in $SET
 #   sixdgs-s3li    the 6DGS module (default size) of the last regsplatfacto run, then its evaluation
 #                  (needs the EfficientNet-Lite0 wheel: carry .gpu6, or .gpu6/whl alone)
@@ -28,7 +29,9 @@ while [ $# -gt 0 ]; do
   case $1 in
     build) gsplat_build_to "$OUT" || exit 1 ;;
     parity) step parity python3 -m benchmarks.raster_gpu_parity --json "$OUT/parity.json" ;;
-    sixdgs-demo) step sixdgs_demo python3 -m benchmarks.sixdgs_pose --module .gpu6/effnet_lite0.pt --world .gpu6/world \
+    sixdgs-demo) [ -d /tmp/world_demo ] || python3 -m benchmarks.gpu.bundle unpack .gpu6/bundle /tmp/world_demo >/dev/null \
+                   || exit 1
+                 step sixdgs_demo python3 -m benchmarks.sixdgs_pose --module .gpu6/effnet_lite0.pt --world /tmp/world_demo \
                    --submap submap_000 --device "$DEV" --json "$OUT/sixdgs_demo.json" ;;
     train) shift; step "train_$1" python3 -m benchmarks.train_timing --data /tmp/world/$SUBMAP --methods "$1" \
              --steps "${STEPS:-20000}" --out /tmp/runs --partial "$OUT/partial.json" --json "$OUT/train_$1.json" ${SET:-} ;;
