@@ -70,6 +70,7 @@ def _override(config, assignments: list[str]) -> None:
 
 
 def build_config(method: str, data: Path, steps: int, out: Path, overrides: list[str], common: list[str] = ()):
+    """The method's TrainerConfig for this benchmark, with `common` then `overrides` applied (dotted paths)."""
     if method == "splatfacto":
         from nerfstudio.configs.method_configs import method_configs
         from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
@@ -91,8 +92,7 @@ def build_config(method: str, data: Path, steps: int, out: Path, overrides: list
     config.output_dir = out
     config.machine.device_type = "cuda" if torch.cuda.is_available() else "cpu"
     _override(config, list(common))
-    if method != "splatfacto":
-        _override(config, overrides)
+    _override(config, overrides)
     return config
 
 
@@ -176,8 +176,8 @@ def run(method: str, data: Path, steps: int, out: Path, overrides: list[str], co
 
     from reloc.eval.recon import reconstruction_metrics
 
-    config = build_config(method, data, steps, out, overrides, common)
-    settings = {"set": [] if method == "splatfacto" else list(overrides), "set_all": list(common)}  # as applied
+    settings = {"set": [] if method == "splatfacto" else list(overrides), "set_all": list(common)}  # --set: variants only
+    config = build_config(method, data, steps, out, settings["set"], settings["set_all"])
     config.set_timestamp()
     config.save_config()
     torch.manual_seed(config.machine.seed)

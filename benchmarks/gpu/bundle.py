@@ -4,10 +4,10 @@ carry to the GPU machine; unpack it there as a one-submap world.
     python -m benchmarks.gpu.bundle pack WORLD submap_010 .gpu/bench/submap_010
     python -m benchmarks.gpu.bundle unpack .gpu/bench/submap_010 /tmp/world    # -> /tmp/world/submap_010
 
-Packing keeps the submap's images, LiDAR and transforms.json (without links to MVS priors), and stores its exact depth as 16-bit
-PNG millimetres (48 KB instead of 1.4 MB a frame at 688x512). It also keeps the submap's entry of
-map.json and the queries whose `relevant_submaps` name it (images only; their relevance list cut
-to this submap). Unpacking restores float32 depth (1 mm steps), writes oracle MVS priors from it
+Packing keeps the submap's images, LiDAR and transforms.json (without links to MVS priors), and
+stores its exact depth as 16-bit PNG millimetres (48 KB instead of 1.4 MB a frame at 688x512). It
+also keeps the submap's entry of map.json and the queries whose `relevant_submaps` name it (images
+only; their relevance list cut to this submap). Unpacking restores float32 depth (1 mm steps), writes oracle MVS priors from it
 (reloc.mvs.priors.write_exact_priors), and writes map.json and queries.json of the one-submap
 world, so `train_timing --data /tmp/world/submap_010` and `sixdgs_pose --world /tmp/world` both run.
 """
@@ -32,7 +32,8 @@ def pack(world: Path, submap: str, dst: Path) -> None:
     (dst / "depth_mm").mkdir(exist_ok=True)
     for f in meta["frames"]:
         # MVS priors linked by reloc-mvs are not packed: unpacking writes oracle priors in their place.
-        f.pop("depth_file_path", None), f.pop("normal_file_path", None)
+        for link in ("depth_file_path", "normal_file_path"):
+            f.pop(link, None)
         depth = np.load(src / f.pop("gt_depth_file_path"))
         name = Path(f["file_path"]).stem
         Image.fromarray(np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)).save(dst / "depth_mm" / f"{name}.png")
