@@ -29,8 +29,7 @@ while [ $# -gt 0 ]; do
   case $1 in
     build) gsplat_build_to "$OUT" || exit 1 ;;
     parity) step parity python3 -m benchmarks.raster_gpu_parity --json "$OUT/parity.json" ;;
-    sixdgs-demo) [ -d /tmp/world_demo ] || python3 -m benchmarks.gpu.bundle unpack .gpu6/bundle /tmp/world_demo >/dev/null \
-                   || exit 1
+    sixdgs-demo) unpack_world .gpu6/bundle /tmp/world_demo submap_000 || exit 1
                  step sixdgs_demo python3 -m benchmarks.sixdgs_pose --module .gpu6/effnet_lite0.pt --world /tmp/world_demo \
                    --submap submap_000 --device "$DEV" --json "$OUT/sixdgs_demo.json" ;;
     train) shift; step "train_$1" python3 -m benchmarks.train_timing --data /tmp/world/$SUBMAP --methods "$1" \

@@ -21,9 +21,13 @@ export NERFSTUDIO_DATAPARSER_CONFIGS="metric-submap=regsplatfacto.dataparser_spe
 if [ -f .gpu/gsplat_cuda.so ]; then
   python3 benchmarks/gpu/prebuilt_gsplat.py /tmp/site .gpu/gsplat_cuda.so || return 1
 fi
-if [ -d ".gpu/bench/${SUBMAP:=submap_010}" ] && [ ! -d "/tmp/world/$SUBMAP" ]; then
-  rm -rf /tmp/world  # a one-submap world: a warm machine may hold another bundle's
-  python3 -m benchmarks.gpu.bundle unpack ".gpu/bench/$SUBMAP" /tmp/world >/dev/null || return 1
+unpack_world() {  # unpack_world BUNDLE WORLD SUBMAP: the one-submap world WORLD, unless it holds SUBMAP already
+  [ -d "$2/$3" ] && return 0
+  rm -rf "$2"  # a warm machine may hold another bundle's world
+  python3 -m benchmarks.gpu.bundle unpack "$1" "$2" >/dev/null
+}
+if [ -d ".gpu/bench/${SUBMAP:=submap_010}" ]; then
+  unpack_world ".gpu/bench/$SUBMAP" /tmp/world "$SUBMAP" || return 1
 fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 [ -f .gpu/commit.txt ] && echo "code: $(cat .gpu/commit.txt)"
