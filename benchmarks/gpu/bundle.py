@@ -7,9 +7,10 @@ carry to the GPU machine; unpack it there as a one-submap world.
 Packing keeps the submap's images, LiDAR and transforms.json (without links to MVS priors), and
 stores its exact depth as 16-bit PNG millimetres (48 KB instead of 1.4 MB a frame at 688x512). It
 also keeps the submap's entry of map.json and the queries whose `relevant_submaps` name it (images
-only; their relevance list cut to this submap). Unpacking restores float32 depth (1 mm steps), writes oracle MVS priors from it
-(reloc.mvs.priors.write_exact_priors), and writes map.json and queries.json of the one-submap
-world, so `train_timing --data /tmp/world/submap_010` and `sixdgs_pose --world /tmp/world` both run.
+only; their relevance list cut to this submap). Unpacking restores float32 depth (1 mm steps),
+writes oracle MVS priors from it (reloc.mvs.priors.write_exact_priors), and writes map.json and
+queries.json of the one-submap world, so `train_timing --data /tmp/world/submap_010` and
+`sixdgs_pose --world /tmp/world` both run.
 """
 
 from __future__ import annotations
