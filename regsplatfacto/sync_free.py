@@ -23,6 +23,8 @@ from typing import Any, Dict
 import torch
 from gsplat.strategy import DefaultStrategy
 
+from .raster.projection import EPS2D
+
 
 @dataclass
 class SyncFreeDefaultStrategy(DefaultStrategy):
@@ -42,7 +44,7 @@ class SyncFreeDefaultStrategy(DefaultStrategy):
     pass alone; `absgrad` needs no correction (the depth pass does not write `means2d.absgrad`)."""
 
     depth_pass_key: str = "means2d_depth"
-    eps2d: float = 0.3
+    eps2d: float = EPS2D
     """The blur the rasterizer adds to every 2D covariance (gsplat's and `raster.rasterization`'s
     default, which regsplatfacto renders with); the footprint radius leaves it out."""
     max_gaussians: int = 0

@@ -13,6 +13,7 @@ import torch
 from torch import Tensor
 
 from .composite import composite
+from .projection import EPS2D
 from .reference import RenderMode, rasterization_torch
 
 Backend = Literal["auto", "gsplat", "torch"]
@@ -46,7 +47,7 @@ def rasterization(
     near_plane: float = 0.01,
     far_plane: float = 1e10,
     radius_clip: float = 0.0,
-    eps2d: float = 0.3,
+    eps2d: float = EPS2D,
     sh_degree: Optional[int] = None,
     packed: bool = True,
     tile_size: int = 16,

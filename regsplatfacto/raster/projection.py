@@ -11,6 +11,10 @@ from typing import NamedTuple, Optional
 import torch
 from torch import Tensor
 
+EPS2D = 0.3
+"""gsplat's default blur (pixels squared) added to every 2D covariance; every renderer here and the
+densification strategy that measures footprints without it share this value."""
+
 
 class Projection(NamedTuple):
     """Per-camera projected Gaussians, each `[C, N, ...]`; entries with `radii == 0` are culled."""
@@ -47,7 +51,7 @@ def project_gaussians(
     Ks: Tensor,
     width: int,
     height: int,
-    eps2d: float = 0.3,
+    eps2d: float = EPS2D,
     near_plane: float = 0.01,
     far_plane: float = 1e10,
     radius_clip: float = 0.0,

@@ -9,7 +9,7 @@ import torch
 from torch import Tensor
 
 from .composite import composite
-from .projection import project_gaussians
+from .projection import EPS2D, project_gaussians
 from .sh import sh_to_rgb
 
 RenderMode = Literal["RGB", "D", "ED", "RGB+D", "RGB+ED"]
@@ -28,7 +28,7 @@ def rasterization_torch(
     near_plane: float = 0.01,
     far_plane: float = 1e10,
     radius_clip: float = 0.0,
-    eps2d: float = 0.3,
+    eps2d: float = EPS2D,
     sh_degree: Optional[int] = None,
     packed: bool = True,
     tile_size: int = 16,
