@@ -6,7 +6,7 @@
 # builds with the same: pyenv's Python 3.12, PyPI's torch 2.11.0 (a cu130 build), this machine's
 # nvcc 13.0 (/usr/local/cuda) and the flags torch's JIT uses there (`-gencode` compute_90 and sm_90,
 # as TORCH_CUDA_ARCH_LIST="9.0+PTX" gives). No GPU is needed to compile. setup_site.sh makes gsplat
-# load the result (benchmarks/gpu/prebuilt_gsplat.py).
+# load the result (benchmarks/gpu/prebuilt_gsplat.py, which also builds it here).
 set -euo pipefail
 out=$(realpath -m "${1:-.gpu/gsplat_cuda.so}")
 work=/tmp/gsplat_build
@@ -19,9 +19,5 @@ wheel=$(ls .whl/gsplat-1.4.0-*.whl 2>/dev/null || true)
 [ -x "$work/venv/bin/python" ] || "$py" -m venv "$work/venv"
 "$work/venv/bin/pip" install -q torch==2.11.0 ninja numpy "$wheel"
 rm -rf "$work/ext"
-# The import builds the extension, then loads it against torch's libraries: a check that it links.
 CUDA_HOME=/usr/local/cuda TORCH_CUDA_ARCH_LIST="9.0+PTX" MAX_JOBS=$(nproc) TORCH_EXTENSIONS_DIR="$work/ext" \
-  "$work/venv/bin/python" -c "from gsplat.cuda._backend import _C; assert _C is not None, 'gsplat build failed'"
-mkdir -p "$(dirname "$out")"
-cp "$work/ext/gsplat_cuda/gsplat_cuda.so" "$out"
-echo "built $out ($(du -h "$out" | cut -f1))"
+  "$work/venv/bin/python" benchmarks/gpu/prebuilt_gsplat.py build "$out"

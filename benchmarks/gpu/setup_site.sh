@@ -19,7 +19,7 @@ export PYTHONPATH=/tmp/site6:/tmp/site:$PWD
 export NERFSTUDIO_METHOD_CONFIGS="regsplatfacto=regsplatfacto.method_configs:regsplatfacto"
 export NERFSTUDIO_DATAPARSER_CONFIGS="metric-submap=regsplatfacto.dataparser_spec:metric_submap"
 if [ -f .gpu/gsplat_cuda.so ]; then
-  python3 benchmarks/gpu/prebuilt_gsplat.py /tmp/site .gpu/gsplat_cuda.so || return 1
+  python3 benchmarks/gpu/prebuilt_gsplat.py use /tmp/site .gpu/gsplat_cuda.so || return 1
 fi
 unpack_world() {  # unpack_world BUNDLE WORLD SUBMAP: the one-submap world WORLD, unless it holds SUBMAP already
   [ -d "$2/$3" ] && return 0
@@ -32,9 +32,6 @@ fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 [ -f .gpu/commit.txt ] && echo "code: $(cat .gpu/commit.txt)"
 
-gsplat_build_to() {  # JIT-build gsplat's CUDA extension (timed) and copy it to $1
-  local t0=$SECONDS
-  python3 -c "from gsplat.cuda._backend import _C; assert _C is not None, 'gsplat build failed'" || return 1
-  echo "gsplat JIT build: $((SECONDS - t0)) s"
-  cp /tmp/ext/gsplat_cuda/gsplat_cuda.so "$1/"
+gsplat_build_to() {  # JIT-build gsplat's CUDA extension (timed) and copy it to $1/gsplat_cuda.so
+  python3 benchmarks/gpu/prebuilt_gsplat.py build "$1/gsplat_cuda.so"
 }
