@@ -3,6 +3,7 @@ carry to the GPU machine; unpack it there as a one-submap world.
 
     python -m benchmarks.gpu.bundle pack WORLD submap_010 .gpu/bench/submap_010
     python -m benchmarks.gpu.bundle unpack .gpu/bench/submap_010 /tmp/world    # -> /tmp/world/submap_010
+    python -m benchmarks.gpu.bundle submap .gpu/bench/submap_010               # prints the submap's name
 
 Packing keeps the submap's images, LiDAR and transforms.json (without links to MVS priors), and
 stores its exact depth as 16-bit PNG millimetres (48 KB instead of 1.4 MB a frame at 688x512). It
@@ -59,11 +60,16 @@ def pack(world: Path, submap: str, dst: Path) -> None:
     print(f"{submap}: {len(meta['frames'])} keyframes, {len(keep)} queries -> {dst}")
 
 
+def submap_name(src: Path) -> str:
+    """The name of the one submap that the bundle `src` holds."""
+    return json.loads((src / "world.json").read_text())["map"]["submaps"][0]["name"]
+
+
 def unpack(src: Path, world: Path) -> None:
     from reloc.mvs.priors import write_exact_priors
 
     world_meta = json.loads((src / "world.json").read_text())
-    submap = world_meta["map"]["submaps"][0]["name"]
+    submap = submap_name(src)
     dst = world / submap
     shutil.copytree(src, dst, dirs_exist_ok=True, ignore=shutil.ignore_patterns("queries", "world.json"))
     if (src / "queries").is_dir():
@@ -86,5 +92,7 @@ if __name__ == "__main__":
         pack(Path(sys.argv[2]), sys.argv[3], Path(sys.argv[4]))
     elif len(sys.argv) == 4 and sys.argv[1] == "unpack":
         unpack(Path(sys.argv[2]), Path(sys.argv[3]))
+    elif len(sys.argv) == 3 and sys.argv[1] == "submap":
+        print(submap_name(Path(sys.argv[2])))
     else:
         raise SystemExit(__doc__)

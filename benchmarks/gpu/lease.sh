@@ -4,7 +4,7 @@
 #   build          gsplat's JIT build, timed; the .so goes to $OUT (save it as .gpu/gsplat_cuda.so)
 #   parity         benchmarks.raster_gpu_parity
 #   sixdgs-demo    benchmarks.sixdgs_pose on the demo module carried in .gpu6/ (effnet_lite0.pt, and the
-#                  demo world's submap_000 packed by benchmarks/gpu/bundle.py as .gpu6/bundle)
+#                  demo world's submap it was trained on, packed by benchmarks/gpu/bundle.py as .gpu6/bundle)
 #   train METHOD   benchmarks.train_timing, $STEPS (20000) steps with Table I, extra args in $SET
 #   sixdgs-s3li    the 6DGS module (default size) of the last regsplatfacto run, then its evaluation
 #                  (needs the EfficientNet-Lite0 wheel: carry .gpu6, or .gpu6/whl alone)
@@ -16,7 +16,7 @@
 # SUBMAP (default submap_010) picks the bundle under .gpu/bench/ that setup_site.sh unpacks as /tmp/world.
 # LEASE_SETUP=/dev/null skips the device set-up (a dry run on a machine that has everything installed).
 set -u
-export SUBMAP=${SUBMAP:-submap_010}
+export SUBMAP=${SUBMAP:-submap_010}  # also setup_site.sh's default; set here for LEASE_SETUP=/dev/null runs
 . "${LEASE_SETUP:-benchmarks/gpu/setup_site.sh}" || exit 1
 DEV=${DEV:-cuda}
 left() { echo $(( ${BUDGET_S:-590} - SECONDS )); }
@@ -29,9 +29,10 @@ while [ $# -gt 0 ]; do
   case $1 in
     build) gsplat_build_to "$OUT" || exit 1 ;;
     parity) step parity python3 -m benchmarks.raster_gpu_parity --json "$OUT/parity.json" ;;
-    sixdgs-demo) unpack_world .gpu6/bundle /tmp/world_demo submap_000 || exit 1
+    sixdgs-demo) demo=$(python3 -m benchmarks.gpu.bundle submap .gpu6/bundle) || exit 1
+                 unpack_world .gpu6/bundle /tmp/world_demo "$demo" || exit 1
                  step sixdgs_demo python3 -m benchmarks.sixdgs_pose --module .gpu6/effnet_lite0.pt --world /tmp/world_demo \
-                   --submap submap_000 --device "$DEV" --json "$OUT/sixdgs_demo.json" ;;
+                   --submap "$demo" --device "$DEV" --json "$OUT/sixdgs_demo.json" ;;
     train) shift; step "train_$1" python3 -m benchmarks.train_timing --data /tmp/world/$SUBMAP --methods "$1" \
              --steps "${STEPS:-20000}" --out /tmp/runs --partial "$OUT/partial.json" --json "$OUT/train_$1.json" ${SET:-} ;;
     sixdgs-s3li) cfg=$(last_run); [ -n "$cfg" ] || { echo "no regsplatfacto run under /tmp/runs"; exit 1; }
