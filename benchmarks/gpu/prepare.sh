@@ -58,7 +58,8 @@ if [ -n "$demo_out" ]; then
   [ -n "$module" ] || { echo "no $demo_out/runs/*/regsplatfacto/*/sixdgs/effnet_lite0.pt: run reloc-demo first" >&2; exit 1; }
   submap=$(basename "$(dirname "$(dirname "$(dirname "$(dirname "$module")")")")")
   cp "$module" .gpu6/effnet_lite0.pt
-  [ -f .gpu6/bundle/world.json ] || "$PY" -m benchmarks.gpu.bundle pack "$demo_out/world" "$submap" .gpu6/bundle
+  rm -rf .gpu6/bundle  # packed again each time (2 MB, a second), so it is always the module's own submap
+  "$PY" -m benchmarks.gpu.bundle pack "$demo_out/world" "$submap" .gpu6/bundle
 fi
 part .gpu/pnp_site.tar.xz
 if [ ! -f .gpu/pnp_site.tar.xz ]; then
