@@ -17,6 +17,7 @@
 # LEASE_SETUP=/dev/null skips the device set-up (a dry run on a machine that has everything installed).
 set -u
 export SUBMAP=${SUBMAP:-submap_010}  # also setup_site.sh's default; set here for LEASE_SETUP=/dev/null runs
+. benchmarks/gpu/functions.sh
 . "${LEASE_SETUP:-benchmarks/gpu/setup_site.sh}" || exit 1
 DEV=${DEV:-cuda}
 left() { echo $(( ${BUDGET_S:-590} - SECONDS )); }

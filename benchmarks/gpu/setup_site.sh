@@ -6,6 +6,7 @@
 # exports PYTHONPATH. Re-sourcing on a warm machine skips what is already there. See
 # docs/benchmarks.md, "Running the GPU benchmarks".
 export PYTHONUNBUFFERED=1 TORCH_EXTENSIONS_DIR=/tmp/ext
+. benchmarks/gpu/functions.sh
 _pip() { python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$1" "${@:2}"; }
 if [ ! -d /tmp/site/gsplat ]; then
   _pip /tmp/site "${WHEELS:-.whl}"/*.whl || return 1  # WHEELS: another wheel folder (e.g. a slimmer set)
@@ -21,17 +22,8 @@ export NERFSTUDIO_DATAPARSER_CONFIGS="metric-submap=regsplatfacto.dataparser_spe
 if [ -f .gpu/gsplat_cuda.so ]; then
   python3 benchmarks/gpu/prebuilt_gsplat.py use /tmp/site .gpu/gsplat_cuda.so || return 1
 fi
-unpack_world() {  # unpack_world BUNDLE WORLD SUBMAP: the one-submap world WORLD, unless it holds SUBMAP already
-  [ -d "$2/$3" ] && return 0
-  rm -rf "$2"  # a warm machine may hold another bundle's world
-  python3 -m benchmarks.gpu.bundle unpack "$1" "$2" >/dev/null
-}
 if [ -d ".gpu/bench/${SUBMAP:=submap_010}" ]; then
   unpack_world ".gpu/bench/$SUBMAP" /tmp/world "$SUBMAP" || return 1
 fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 [ -f .gpu/commit.txt ] && echo "code: $(cat .gpu/commit.txt)"
-
-gsplat_build_to() {  # JIT-build gsplat's CUDA extension (timed) and copy it to $1/gsplat_cuda.so
-  python3 benchmarks/gpu/prebuilt_gsplat.py build "$1/gsplat_cuda.so"
-}
