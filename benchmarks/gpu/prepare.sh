@@ -48,7 +48,7 @@ part .gpu/gsplat_cuda.so
 part .gpu/bench
 for s in submap_010 submap_018; do
   [ -f ".gpu/bench/$s/world.json" ] && continue
-  [ -f "$S3LI/map.json" ] || .venv/bin/reloc-synth s3li --out "$S3LI"
+  [ -f "$S3LI/map.json" ] || "$PY" -m reloc.cli.synth s3li --out "$S3LI"
   "$PY" -m benchmarks.gpu.bundle pack "$S3LI" "$s" ".gpu/bench/$s"
 done
 if [ -n "$demo_out" ]; then
