@@ -73,10 +73,16 @@ fi
 git rev-parse --short HEAD > .gpu/commit.txt
 
 tree=$(git ls-files -z | du -cb --files0-from=- | tail -1 | cut -f1)
-mib() { du -cb "$@" | tail -1 | awk -v t="$tree" '{ printf "%.1f", ($1 + t) / 1048576 }'; }
-echo "carry sizes with the tree ($(( tree / 1024 )) KiB), 64 MiB at most:"
-echo "  train + 6DGS, slim set:      $(mib .gpu/whl1 .gpu/gsplat_cuda.so .gpu/bench/submap_018 .gpu/commit.txt) MiB"
-echo "  JIT build + train + 6DGS:    $(mib .whl .gpu6/whl .gpu/bench/submap_018 .gpu/commit.txt) MiB"
-[ -z "$demo_out" ] || echo "  6DGS on the demo module:     $(mib .gpu/whl1 .gpu/gsplat_cuda.so .gpu6/effnet_lite0.pt \
-  .gpu6/bundle .gpu/commit.txt) MiB"
-echo "  PnP on a warm machine:       $(mib .gpu/pnp_site.tar.xz .gpu/commit.txt) MiB (wheels and /tmp/world there already)"
+carry_set() {  # carry_set NAME PATH...: the set's size with the tree, and the exact list to pass as run's carry
+  local name=$1; shift
+  local size; size=$(du -cb "$@" | tail -1 | awk -v t="$tree" '{ printf "%.1f", ($1 + t) / 1048576 }')
+  local over; over=$(awk -v s="$size" 'BEGIN { print (s > 64) ? "  OVER 64 MiB: do not use" : "" }')
+  printf '  %-28s %5s MiB%s\n    carry: [%s]\n' "$name" "$size" "$over" "$(printf '"%s", ' "$@" | sed 's/, $//')"
+}
+# A call's carry is exactly one of these lists (a whole folder such as .gpu6 may be over the limit).
+echo "carry sets with the tree ($(( tree / 1024 )) KiB), 64 MiB at most:"
+carry_set "train + 6DGS, slim set" .gpu/whl1 .gpu/gsplat_cuda.so .gpu/bench/submap_018 .gpu/commit.txt
+carry_set "JIT build + train + 6DGS" .whl .gpu6/whl .gpu/bench/submap_018 .gpu/commit.txt
+[ ! -f .gpu6/effnet_lite0.pt ] || carry_set "6DGS on the demo module" .gpu/whl1 .gpu/gsplat_cuda.so \
+  .gpu6/effnet_lite0.pt .gpu6/bundle .gpu/commit.txt
+carry_set "PnP on a warm machine" .gpu/pnp_site.tar.xz .gpu/commit.txt  # wheels and /tmp/world there already
