@@ -75,9 +75,9 @@ git rev-parse --short HEAD > .gpu/commit.txt
 tree=$(git ls-files -z | du -cb --files0-from=- | tail -1 | cut -f1)
 carry_set() {  # carry_set NAME PATH...: the set's size with the tree, and the exact list to pass as run's carry
   local name=$1; shift
-  local size; size=$(du -cb "$@" | tail -1 | awk -v t="$tree" '{ printf "%.1f", ($1 + t) / 1048576 }')
-  local over; over=$(awk -v s="$size" 'BEGIN { print (s > 64) ? "  OVER 64 MiB: do not use" : "" }')
-  printf '  %-28s %5s MiB%s\n    carry: [%s]\n' "$name" "$size" "$over" "$(printf '"%s", ' "$@" | sed 's/, $//')"
+  local size; size=$(du -cb "$@" | tail -1 | awk -v t="$tree" \
+    '{ s = ($1 + t) / 1048576; printf "%5.1f MiB%s", s, (s > 64 ? "  OVER 64 MiB: do not use" : "") }')
+  printf '  %-28s %s\n    carry: [%s]\n' "$name" "$size" "$(printf '"%s", ' "$@" | sed 's/, $//')"
 }
 # A call's carry is exactly one of these lists (a whole folder such as .gpu6 may be over the limit).
 echo "carry sets with the tree ($(( tree / 1024 )) KiB), 64 MiB at most:"
