@@ -3,11 +3,12 @@
 # repository root on the device machine (docs/benchmarks.md, "Running the GPU benchmarks").
 #   build          gsplat's JIT build, timed; the .so goes to $OUT (save it as .gpu/gsplat_cuda.so)
 #   parity         benchmarks.raster_gpu_parity
-#   sixdgs-demo    benchmarks.sixdgs_pose on the demo module carried in .gpu6/ (effnet_lite0.pt, and the
-#                  demo world's submap it was trained on, packed by benchmarks/gpu/bundle.py as .gpu6/bundle)
+#   sixdgs-demo    benchmarks.sixdgs_pose on the demo module: carry .gpu6/effnet_lite0.pt and the
+#                  demo world's submap it was trained on, packed by benchmarks/gpu/bundle.py as .gpu6/bundle
+#                  (not the whole .gpu6: with .gpu/whl1 it is over the 64 MiB carry; prepare.sh prints the lists)
 #   train METHOD   benchmarks.train_timing, $STEPS (20000) steps with Table I, extra args in $SET
 #   sixdgs-s3li    the 6DGS module (default size) of the last regsplatfacto run, then its evaluation
-#                  (needs the EfficientNet-Lite0 wheel: carry .gpu6, or .gpu6/whl alone)
+#                  (needs the EfficientNet-Lite0 wheels: .gpu/whl1 holds them, else carry .gpu6/whl)
 #                  (on submap_010 every relevant query is a reverse or crossing pass: time it there, but
 #                  measure accuracy with SUBMAP=submap_018, which has same-direction queries)
 #   pnp            benchmarks.pnp_matchers, ALIKED + LightGlue on the GPU (.gpu/pnp_site.tar.xz)
