@@ -1,5 +1,6 @@
 # The GPU harness's shell functions, sourced by setup_site.sh and lease.sh (so that lease.sh has them
-# when LEASE_SETUP skips the device set-up).
+# when LEASE_SETUP skips the device set-up), and the submap they work on.
+export SUBMAP=${SUBMAP:-submap_010}  # the bundle under .gpu/bench/ unpacked as /tmp/world
 unpack_world() {  # unpack_world BUNDLE WORLD SUBMAP: the one-submap world WORLD, unless it holds SUBMAP already
   [ -d "$2/$3" ] && return 0
   rm -rf "$2"  # a warm machine may hold another bundle's world

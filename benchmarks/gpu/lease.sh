@@ -17,7 +17,6 @@
 # SUBMAP (default submap_010) picks the bundle under .gpu/bench/ that setup_site.sh unpacks as /tmp/world.
 # LEASE_SETUP=/dev/null skips the device set-up (a dry run on a machine that has everything installed).
 set -u
-export SUBMAP=${SUBMAP:-submap_010}  # also setup_site.sh's default; set here for LEASE_SETUP=/dev/null runs
 . benchmarks/gpu/functions.sh
 . "${LEASE_SETUP:-benchmarks/gpu/setup_site.sh}" || exit 1
 DEV=${DEV:-cuda}

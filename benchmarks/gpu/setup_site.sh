@@ -22,7 +22,7 @@ export NERFSTUDIO_DATAPARSER_CONFIGS="metric-submap=regsplatfacto.dataparser_spe
 if [ -f .gpu/gsplat_cuda.so ]; then
   python3 benchmarks/gpu/prebuilt_gsplat.py use /tmp/site .gpu/gsplat_cuda.so || return 1
 fi
-if [ -d ".gpu/bench/${SUBMAP:=submap_010}" ]; then
+if [ -d ".gpu/bench/$SUBMAP" ]; then
   unpack_world ".gpu/bench/$SUBMAP" /tmp/world "$SUBMAP" || return 1
 fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
