@@ -2,14 +2,19 @@
 
     python benchmarks/gpu/prebuilt_gsplat.py build OUT.so              # JIT-build (timed), copy the .so to OUT.so
     python benchmarks/gpu/prebuilt_gsplat.py use SITE_PACKAGES path/to/gsplat_cuda.so
+    python benchmarks/gpu/prebuilt_gsplat.py check SITE_PACKAGES     # the .so renders; else undo `use`
 
 `build` imports gsplat's extension, which JIT-compiles it on first use (into TORCH_EXTENSIONS_DIR) and
 loads it against torch's libraries, so a `.so` that comes out also links. `use`: gsplat first tries
 `from gsplat import csrc` (its ahead-of-time build); this writes a `gsplat/csrc` package that loads the
-given .so (built for the same torch and CUDA) under its own module name, `gsplat_cuda`.
+given .so (built for the same torch and CUDA) under its own module name, `gsplat_cuda`. `check` renders
+a few Gaussians with it; if that fails (a .so built elsewhere that does not load or run here), it
+removes the `gsplat/csrc` package again so that gsplat falls back to its JIT build, and exits 1 when
+the installed wheel has no CUDA sources to build from (a slim wheel: carry the full one).
 """
 
 import shutil
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -43,10 +48,41 @@ def use(site: Path, so: Path) -> None:
     print(f"gsplat will load {so.resolve()}")
 
 
+# Run in a child process: a .so that fails to load would leave this interpreter's gsplat half-imported.
+RENDER_TEST = """
+import torch
+import gsplat.csrc  # the .so itself: if it does not load, fail here rather than let gsplat JIT-build
+from gsplat import rasterization
+g = torch.Generator(device="cuda").manual_seed(0)
+n = 64
+means = torch.randn(n, 3, device="cuda", generator=g) * 0.3 + torch.tensor([0.0, 0.0, 3.0], device="cuda")
+quats = torch.nn.functional.normalize(torch.randn(n, 4, device="cuda", generator=g), dim=-1)
+scales = torch.full((n, 3), 0.05, device="cuda")
+colors = torch.rand(n, 3, device="cuda", generator=g)
+K = torch.tensor([[[60.0, 0.0, 32.0], [0.0, 60.0, 24.0], [0.0, 0.0, 1.0]]], device="cuda")
+img, alpha, _ = rasterization(means, quats, scales, torch.ones(n, device="cuda"), colors,
+                              torch.eye(4, device="cuda")[None], K, 64, 48)
+assert torch.isfinite(img).all() and alpha.max() > 0.5, "the render is empty or not finite"
+print(f"gsplat's extension renders: alpha max {alpha.max().item():.3f}")
+"""
+
+
+def check(site: Path) -> None:
+    if subprocess.run([sys.executable, "-c", RENDER_TEST]).returncode == 0:
+        return
+    shutil.rmtree(site / "gsplat" / "csrc", ignore_errors=True)
+    if not list((site / "gsplat" / "cuda" / "csrc").glob("*.cu")):
+        raise SystemExit(f"the prebuilt .so does not render, and {site}/gsplat has no CUDA sources to JIT-build "
+                         "from (a slim wheel): carry the full gsplat wheel (.whl)")
+    print("the prebuilt .so does not render: gsplat will JIT-build its extension instead (~195 s)")
+
+
 if __name__ == "__main__":
     if len(sys.argv) == 3 and sys.argv[1] == "build":
         build(Path(sys.argv[2]))
     elif len(sys.argv) == 4 and sys.argv[1] == "use":
         use(Path(sys.argv[2]), Path(sys.argv[3]))
+    elif len(sys.argv) == 3 and sys.argv[1] == "check":
+        check(Path(sys.argv[2]))
     else:
         raise SystemExit(__doc__)

@@ -1,6 +1,6 @@
 # Source on the device machine, from the repository root: `. benchmarks/gpu/setup_site.sh`.
 # Installs the carried wheels (.whl/ -> /tmp/site, and .gpu6/whl/ -> /tmp/site6 when carried), makes
-# gsplat load .gpu/gsplat_cuda.so when carried (else gsplat JIT-builds into /tmp/ext on first use:
+# gsplat load .gpu/gsplat_cuda.so when carried and it renders (else gsplat JIT-builds into /tmp/ext on first use:
 # ~4 min; `gsplat_build_to DIR` builds it now and copies the .so there), unpacks the bundled
 # submap .gpu/bench/$SUBMAP (default submap_010) as the one-submap world /tmp/world (benchmarks/gpu/bundle.py), and
 # exports PYTHONPATH. Re-sourcing on a warm machine skips what is already there. See
@@ -21,6 +21,7 @@ export NERFSTUDIO_METHOD_CONFIGS="regsplatfacto=regsplatfacto.method_configs:reg
 export NERFSTUDIO_DATAPARSER_CONFIGS="metric-submap=regsplatfacto.dataparser_spec:metric_submap"
 if [ -f .gpu/gsplat_cuda.so ]; then
   python3 benchmarks/gpu/prebuilt_gsplat.py use /tmp/site .gpu/gsplat_cuda.so || return 1
+  python3 benchmarks/gpu/prebuilt_gsplat.py check /tmp/site || return 1  # else the JIT build
 fi
 if [ -d ".gpu/bench/$SUBMAP" ]; then
   unpack_world ".gpu/bench/$SUBMAP" /tmp/world "$SUBMAP" || return 1
