@@ -1,16 +1,15 @@
 """Build gsplat's CUDA extension once and make an installed gsplat use it instead of JIT-compiling (~4 min).
 
     python benchmarks/gpu/prebuilt_gsplat.py build OUT.so              # JIT-build (timed), copy the .so to OUT.so
-    python benchmarks/gpu/prebuilt_gsplat.py use SITE_PACKAGES path/to/gsplat_cuda.so
-    python benchmarks/gpu/prebuilt_gsplat.py check SITE_PACKAGES     # the .so renders; else undo `use`
+    python benchmarks/gpu/prebuilt_gsplat.py use SITE_PACKAGES path/to/gsplat_cuda.so  # if it renders here
 
 `build` imports gsplat's extension, which JIT-compiles it on first use (into TORCH_EXTENSIONS_DIR) and
 loads it against torch's libraries, so a `.so` that comes out also links. `use`: gsplat first tries
 `from gsplat import csrc` (its ahead-of-time build); this writes a `gsplat/csrc` package that loads the
-given .so (built for the same torch and CUDA) under its own module name, `gsplat_cuda`. `check` renders
-a few Gaussians with it; if that fails (a .so built elsewhere that does not load or run here), it
-removes the `gsplat/csrc` package again so that gsplat falls back to its JIT build, and exits 1 when
-the installed wheel has no CUDA sources to build from (a slim wheel: carry the full one).
+given .so (built for the same torch and CUDA) under its own module name, `gsplat_cuda`, then renders a
+few Gaussians with it. If that fails (a .so built elsewhere that does not load or run here), it removes
+the `gsplat/csrc` package again so that gsplat falls back to its JIT build, and exits 1 when the
+installed wheel has no CUDA sources to build from (a slim wheel: carry the full one).
 """
 
 import shutil
@@ -41,13 +40,6 @@ def build(out: Path) -> None:
     print(f"gsplat build: {time.time() - t0:.0f} s; {_C.__file__} -> {out} ({out.stat().st_size / 2**20:.1f} MiB)")
 
 
-def use(site: Path, so: Path) -> None:
-    pkg = site / "gsplat" / "csrc"
-    pkg.mkdir(exist_ok=True)
-    (pkg / "__init__.py").write_text(SHIM.format(so=str(so.resolve())))
-    print(f"gsplat will load {so.resolve()}")
-
-
 # Run in a child process: a .so that fails to load would leave this interpreter's gsplat half-imported.
 RENDER_TEST = """
 import torch
@@ -67,10 +59,14 @@ print(f"gsplat's extension renders: alpha max {alpha.max().item():.3f}")
 """
 
 
-def check(site: Path) -> None:
+def use(site: Path, so: Path) -> None:
+    pkg = site / "gsplat" / "csrc"
+    pkg.mkdir(exist_ok=True)
+    (pkg / "__init__.py").write_text(SHIM.format(so=str(so.resolve())))
     if subprocess.run([sys.executable, "-c", RENDER_TEST]).returncode == 0:
+        print(f"gsplat will load {so.resolve()}")
         return
-    shutil.rmtree(site / "gsplat" / "csrc", ignore_errors=True)
+    shutil.rmtree(pkg)
     if not list((site / "gsplat" / "cuda" / "csrc").glob("*.cu")):
         raise SystemExit(f"the prebuilt .so does not render, and {site}/gsplat has no CUDA sources to JIT-build "
                          "from (a slim wheel): carry the full gsplat wheel (.whl)")
@@ -82,7 +78,5 @@ if __name__ == "__main__":
         build(Path(sys.argv[2]))
     elif len(sys.argv) == 4 and sys.argv[1] == "use":
         use(Path(sys.argv[2]), Path(sys.argv[3]))
-    elif len(sys.argv) == 3 and sys.argv[1] == "check":
-        check(Path(sys.argv[2]))
     else:
         raise SystemExit(__doc__)

@@ -83,7 +83,7 @@ carry_set() {  # carry_set NAME PATH...: the set's size with the tree, and the e
 echo "carry sets with the tree ($(( tree / 1024 )) KiB), 64 MiB at most:"
 carry_set "train + 6DGS, slim set" .gpu/whl1 .gpu/gsplat_cuda.so .gpu/bench/submap_018 .gpu/commit.txt
 carry_set "JIT build + train + 6DGS" .whl .gpu6/whl .gpu/bench/submap_018 .gpu/commit.txt
-# The full wheel beside the .so: if the .so does not render there, gsplat JIT-builds (prebuilt_gsplat.py check).
+# The full wheel beside the .so: if the .so does not render there, gsplat JIT-builds (prebuilt_gsplat.py use).
 carry_set "train, .so with JIT fallback" .whl .gpu/gsplat_cuda.so .gpu/bench/submap_018 .gpu/commit.txt
 carry_set "6DGS wheels on a warm machine" .gpu6/whl .gpu/commit.txt  # after a train call: its run is there
 [ ! -f .gpu6/effnet_lite0.pt ] || carry_set "6DGS on the demo module" .gpu/whl1 .gpu/gsplat_cuda.so \

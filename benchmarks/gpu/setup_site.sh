@@ -20,8 +20,7 @@ export PYTHONPATH=/tmp/site6:/tmp/site:$PWD
 export NERFSTUDIO_METHOD_CONFIGS="regsplatfacto=regsplatfacto.method_configs:regsplatfacto"
 export NERFSTUDIO_DATAPARSER_CONFIGS="metric-submap=regsplatfacto.dataparser_spec:metric_submap"
 if [ -f .gpu/gsplat_cuda.so ]; then
-  python3 benchmarks/gpu/prebuilt_gsplat.py use /tmp/site .gpu/gsplat_cuda.so || return 1
-  python3 benchmarks/gpu/prebuilt_gsplat.py check /tmp/site || return 1  # else the JIT build
+  python3 benchmarks/gpu/prebuilt_gsplat.py use /tmp/site .gpu/gsplat_cuda.so || return 1  # else the JIT build
 fi
 if [ -d ".gpu/bench/$SUBMAP" ]; then
   unpack_world ".gpu/bench/$SUBMAP" /tmp/world "$SUBMAP" || return 1
