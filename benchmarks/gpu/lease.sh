@@ -5,7 +5,8 @@
 #   parity         benchmarks.raster_gpu_parity
 #   sixdgs-demo    benchmarks.sixdgs_pose on the demo module: carry .gpu6/effnet_lite0.pt and the
 #                  demo world's submap it was trained on, packed by benchmarks/gpu/bundle.py as .gpu6/bundle
-#                  (not the whole .gpu6: with .gpu/whl1 it is over the 64 MiB carry; prepare.sh prints the lists)
+#                  (not the whole .gpu6: with .gpu/whl1 it is over the 64 MiB carry; prepare.sh prints the lists);
+#                  MODULES="A.pt B.pt" times other modules trained on that submap (sixdgs_demo_A.json, ...)
 #   train METHOD   benchmarks.train_timing, $STEPS (20000) steps with Table I, extra args in $SET
 #   sixdgs-s3li    the 6DGS module (default size) of the last regsplatfacto run, then its evaluation
 #                  (needs the EfficientNet-Lite0 wheels: .gpu/whl1 holds them, else carry .gpu6/whl)
@@ -32,8 +33,11 @@ while [ $# -gt 0 ]; do
     parity) step parity python3 -m benchmarks.raster_gpu_parity --json "$OUT/parity.json" ;;
     sixdgs-demo) demo=$(python3 -m benchmarks.gpu.bundle submap .gpu6/bundle) || exit 1
                  unpack_world .gpu6/bundle /tmp/world_demo "$demo" || exit 1
-                 step sixdgs_demo python3 -m benchmarks.sixdgs_pose --module .gpu6/effnet_lite0.pt --world /tmp/world_demo \
-                   --submap "$demo" --device "$DEV" --json "$OUT/sixdgs_demo.json" ;;
+                 for m in ${MODULES:-.gpu6/effnet_lite0.pt}; do
+                   n=sixdgs_demo; [ "$m" = .gpu6/effnet_lite0.pt ] || n=sixdgs_demo_$(basename "$m" .pt)
+                   step $n python3 -m benchmarks.sixdgs_pose --module "$m" --world /tmp/world_demo \
+                     --submap "$demo" --device "$DEV" --json "$OUT/$n.json"
+                 done ;;
     train) shift; step "train_$1" python3 -m benchmarks.train_timing --data /tmp/world/$SUBMAP --methods "$1" \
              --steps "${STEPS:-20000}" --out /tmp/runs --partial "$OUT/partial.json" --json "$OUT/train_$1.json" ${SET:-} ;;
     sixdgs-s3li) cfg=$(last_run); [ -n "$cfg" ] || { echo "no regsplatfacto run under /tmp/runs"; exit 1; }
