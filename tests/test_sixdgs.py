@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from benchmarks.gpu.bundle import strip_module
 from regsplatfacto.data.lidar_colours import colour_points
 from regsplatfacto.data.submap import load_submap, read_lidar
 from regsplatfacto.geometry import rotation_angle_deg
@@ -111,6 +112,11 @@ def test_training_resumes_exactly(tiny_submap, tmp_path, monkeypatch):
     torch.testing.assert_close(loaded.state_dict()["key.weight"], full.state_dict()["key.weight"])
     with pytest.raises(ValueError, match="other settings"):
         train_sixdgs(scene, views, backbone, tmp_path / "cut.pt", SMALL, TrainConfig(steps=5), progress=False)
+    # The GPU harness carries modules without their optimizer state: the same model, a smaller file.
+    strip_module(tmp_path / "full.pt", tmp_path / "carried.pt")
+    assert (tmp_path / "carried.pt").stat().st_size < (tmp_path / "full.pt").stat().st_size
+    for (name, a), b in zip(full.state_dict().items(), load_sixdgs(tmp_path / "carried.pt").state_dict().values()):
+        torch.testing.assert_close(a, b, msg=name)
 
 
 def test_improved_mode_beats_random_poses_on_held_out_keyframes(tiny_submap, tmp_path):

@@ -4,6 +4,7 @@ carry to the GPU machine; unpack it there as a one-submap world.
     python -m benchmarks.gpu.bundle pack WORLD submap_010 .gpu/bench/submap_010
     python -m benchmarks.gpu.bundle unpack .gpu/bench/submap_010 /tmp/world    # -> /tmp/world/submap_010
     python -m benchmarks.gpu.bundle submap .gpu/bench/submap_010               # prints the submap's name
+    python -m benchmarks.gpu.bundle module RUN/sixdgs/effnet_lite0.pt .gpu6/effnet_lite0_paper.pt
 
 Packing keeps the submap's images, LiDAR and transforms.json (without links to MVS priors), and
 stores its exact depth as 16-bit PNG millimetres (48 KB instead of 1.4 MB a frame at 688x512). It
@@ -12,6 +13,9 @@ only; their relevance list cut to this submap). Unpacking restores float32 depth
 writes oracle MVS priors from it (reloc.mvs.priors.write_exact_priors), and writes map.json and
 queries.json of the one-submap world, so `train_timing --data /tmp/world/submap_010` and
 `sixdgs_pose --world /tmp/world` both run.
+
+`module` copies a trained 6DGS module without its optimizer state (a paper-sized one: 20 MB -> 8 MB),
+which `load_sixdgs` reads for inference; training cannot resume from the copy.
 """
 
 from __future__ import annotations
@@ -87,6 +91,16 @@ def unpack(src: Path, world: Path) -> None:
     (world / "queries.json").write_text(json.dumps(world_meta["queries"], indent=1))
 
 
+def strip_module(src: Path, dst: Path) -> None:
+    import torch
+
+    ckpt = torch.load(src, map_location="cpu", weights_only=False)
+    if not isinstance(ckpt, dict) or "optimizer" not in ckpt or "model" not in ckpt:
+        raise SystemExit(f"{src}: not a 6DGS training checkpoint (no 'model' and 'optimizer' entries)")
+    del ckpt["optimizer"]
+    torch.save(ckpt, dst)
+
+
 if __name__ == "__main__":
     if len(sys.argv) == 5 and sys.argv[1] == "pack":
         pack(Path(sys.argv[2]), sys.argv[3], Path(sys.argv[4]))
@@ -94,5 +108,7 @@ if __name__ == "__main__":
         unpack(Path(sys.argv[2]), Path(sys.argv[3]))
     elif len(sys.argv) == 3 and sys.argv[1] == "submap":
         print(submap_name(Path(sys.argv[2])))
+    elif len(sys.argv) == 4 and sys.argv[1] == "module":
+        strip_module(Path(sys.argv[2]), Path(sys.argv[3]))
     else:
         raise SystemExit(__doc__)
