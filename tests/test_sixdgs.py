@@ -115,8 +115,10 @@ def test_training_resumes_exactly(tiny_submap, tmp_path, monkeypatch):
     # The GPU harness carries modules without their optimizer state: the same model, a smaller file.
     strip_module(tmp_path / "full.pt", tmp_path / "carried.pt")
     assert (tmp_path / "carried.pt").stat().st_size < (tmp_path / "full.pt").stat().st_size
-    for (name, a), b in zip(full.state_dict().items(), load_sixdgs(tmp_path / "carried.pt").state_dict().values()):
-        torch.testing.assert_close(a, b, msg=name)
+    carried = load_sixdgs(tmp_path / "carried.pt").state_dict()
+    assert carried.keys() == full.state_dict().keys()
+    for name, value in full.state_dict().items():
+        torch.testing.assert_close(carried[name], value, msg=name)
 
 
 def test_improved_mode_beats_random_poses_on_held_out_keyframes(tiny_submap, tmp_path):
