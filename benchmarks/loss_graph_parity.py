@@ -21,6 +21,7 @@ from rich.console import Console
 from rich.table import Table
 
 from regsplatfacto import losses
+from splatmap.lidar import LidarCloud
 from regsplatfacto.graphs import GraphCache
 
 
@@ -51,7 +52,7 @@ def parity(device: str, calls: int = 3) -> dict:
     terms = losses.GeometricTerms(depth_weight=0.05, normal_weight=0.1, chamfer=True, factor=factor,
                                   chamfer_samples=width * height)  # fmt: skip
     _, cloud = _view(width, height, factor, 6000, 0, "cpu")
-    lidar = losses.LidarCloud(cloud)
+    lidar = LidarCloud(cloud)
     cache = GraphCache()
     rows = []
     for call in range(calls):  # fresh inputs each call: the replay must read them, not the captured ones
@@ -78,7 +79,7 @@ def timing(device: str, steps: int = 200) -> dict:
     width, height = 688, 512
     terms = losses.GeometricTerms(depth_weight=0.05, normal_weight=0.1, chamfer=True, factor=1)
     args, cloud = _view(width, height, 1, 190_000, 0, device)
-    lidar = losses.LidarCloud(cloud)
+    lidar = LidarCloud(cloud)
     out = {}
     for name, cache in (("eager", GraphCache(enabled=False)), ("graph", GraphCache())):
         depth = args[0].detach().clone().requires_grad_(True)

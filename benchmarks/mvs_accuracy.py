@@ -20,7 +20,7 @@ from rich.console import Console
 from rich.table import Table
 
 from reloc.eval.depth import DepthErrors
-from reloc.mapdata import load_map
+from splatmap.mapdata import load_map
 from reloc.mvs.consistency import ConsistencyConfig
 from reloc.mvs.fill import FillConfig
 from reloc.mvs.pipeline import MVSPipelineConfig, run_submap

@@ -21,9 +21,9 @@ from PIL import Image
 from rich.console import Console
 from rich.table import Table
 
-from regsplatfacto.data.submap import load_submap
-from regsplatfacto.geometry import c2w_cv_from_gl, rotation_angle_deg
-from reloc.mapdata import load_map
+from splatmap.submap import load_submap
+from splatmap.camera import c2w_cv_from_gl, rotation_angle_deg
+from splatmap.mapdata import load_map
 from reloc.pose.features import make_matcher
 from reloc.pose.pnp import PnPConfig, Reference, estimate_pose_pnp
 

@@ -19,7 +19,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from regsplatfacto.geometry import rigid, rotation_angle_deg
+from splatmap.camera import rigid, rotation_angle_deg
 from reloc.pose.features import make_matcher
 from reloc.pose.refine import RefineConfig, refine_pose
 from reloc.world.config import PRESETS

@@ -21,7 +21,7 @@ import torch
 from rich.console import Console
 from rich.table import Table
 
-from reloc.mapdata import load_map, load_queries
+from splatmap.mapdata import load_map, load_queries
 from reloc.retrieval.descriptors import DESCRIPTORS, make_descriptor
 from reloc.retrieval.index import IndexConfig
 from reloc.retrieval.mapindex import index_map

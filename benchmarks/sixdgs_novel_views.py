@@ -21,7 +21,7 @@ from rich.table import Table
 
 from benchmarks.sixdgs_pose import evaluate
 from reloc.checkpoints import load_pipeline
-from reloc.mapdata import load_map
+from splatmap.mapdata import load_map
 from reloc.pose.backbone import make_backbone
 from reloc.pose.novel_views import NovelViewConfig
 from reloc.pose.rays import RayConfig

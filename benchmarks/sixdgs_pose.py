@@ -22,8 +22,8 @@ from PIL import Image
 from rich.console import Console
 from rich.table import Table
 
-from regsplatfacto.geometry import c2w_cv_from_gl, invert_rigid, rotation_angle_deg
-from reloc.mapdata import load_map, load_queries
+from splatmap.camera import c2w_cv_from_gl, invert_rigid, rotation_angle_deg
+from splatmap.mapdata import load_map, load_queries
 from reloc.pose.backbone import make_backbone
 from reloc.pose.sixdgs import estimate_pose
 from reloc.pose.sixdgs_train import load_sixdgs, views_from_submap

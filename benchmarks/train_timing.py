@@ -30,7 +30,7 @@ def _patch_nerfstudio_for_offline_splatfacto() -> None:
     from nerfstudio.data.dataparsers.nerfstudio_dataparser import Nerfstudio
     from nerfstudio.models.splatfacto import SplatfactoModel
 
-    from regsplatfacto.data.ply import read_points_ply
+    from splatmap.ply import read_points_ply
     from regsplatfacto.model import RegSplatfactoModel, offline_lpips
 
     def load_points(self, ply_file_path, transform_matrix, scale_factor):

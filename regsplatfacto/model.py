@@ -22,7 +22,8 @@ from scipy.spatial import cKDTree
 
 from regsplatfacto import losses
 from regsplatfacto.fused import FusedSSIM
-from regsplatfacto.geometry import w2c_cv_from_c2w_gl
+from splatmap.camera import w2c_cv_from_c2w_gl
+from splatmap.lidar import LidarCloud
 from regsplatfacto.graphs import GraphCache
 from regsplatfacto.lpips import OfflineLPIPS
 from regsplatfacto.raster import rasterization, render_expected_depth
@@ -134,7 +135,7 @@ class RegSplatfactoModel(SplatfactoModel):
             dc = RGB2SH(rgb) if cfg.sh_degree > 0 else torch.logit(rgb, eps=1e-10)
             self.gauss_params["features_dc"].data.copy_(dc)
 
-        self.lidar = losses.LidarCloud(meta["lidar_xyz"]) if "lidar_xyz" in meta else None
+        self.lidar = LidarCloud(meta["lidar_xyz"]) if "lidar_xyz" in meta else None
         # The same densification and metrics, without making every training step wait for the GPU,
         # and the same SSIM in fewer kernel launches.
         self.strategy = SyncFreeDefaultStrategy.from_strategy(self.strategy, max_gaussians=cfg.max_gaussians)

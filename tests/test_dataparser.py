@@ -12,8 +12,8 @@ import torch
 from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatamanagerConfig
 
 from regsplatfacto.data.dataparser import MetricSubmapDataParserConfig, split_indices
-from regsplatfacto.data.ply import read_points_ply, write_points_ply
-from regsplatfacto.data.submap import SubmapFormatError
+from splatmap.ply import read_points_ply, write_points_ply
+from splatmap.submap import SubmapFormatError
 
 
 def _parse(path, split="train", **kw):

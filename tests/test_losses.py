@@ -8,6 +8,8 @@ import pytest
 import torch
 
 from regsplatfacto import losses
+from splatmap.camera import normals_from_depth, project
+from splatmap.lidar import LidarCloud
 
 
 def test_depth_l1_over_valid_pixels_only():
@@ -34,7 +36,7 @@ def test_normals_of_a_plane(normal):
     n = torch.nn.functional.normalize(torch.tensor(normal, dtype=torch.float64), dim=0)
     depth = _plane_depth(n, -5.0, K, 24, 32)  # n . p = -5: the plane faces the camera
     assert (depth > 0).all()
-    est, ok = losses.normals_from_depth(depth, K)
+    est, ok = normals_from_depth(depth, K)
     assert ok.sum() == 22 * 30 and not ok[0].any() and not ok[:, 0].any()
     torch.testing.assert_close(est[ok[..., 0]], n.expand(22 * 30, 3), atol=1e-9, rtol=0)
 
@@ -49,7 +51,7 @@ def test_normal_cosine():
 
 
 def test_chamfer_terms_and_their_gradients():
-    lidar = losses.LidarCloud(torch.tensor([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]]))
+    lidar = LidarCloud(torch.tensor([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]]))
     pts = torch.tensor([[0.0, 3.0, 4.0], [9.0, 0.0, 0.0]], requires_grad=True)
     acc = losses.chamfer_accuracy(pts, lidar)
     assert acc.item() == pytest.approx((5.0 + 1.0) / 2)
@@ -68,7 +70,7 @@ def test_chamfer_terms_and_their_gradients():
 def test_masked_chamfer_terms_ignore_placeholders():
     """With `weights`, unset entries change neither the value nor the matches (the fixed-size,
     sync-free form the model uses): the same numbers as on the kept entries alone."""
-    lidar = losses.LidarCloud(torch.tensor([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]]))
+    lidar = LidarCloud(torch.tensor([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]]))
     pts = torch.tensor([[0.0, 3.0, 4.0], [9.0, 0.0, 0.0], [0.0, 0.0, 0.5]])  # the last is a placeholder
     w = torch.tensor([True, True, False])
     for reduction, expected in (("mean", 3.0), ("sum", 6.0)):
@@ -112,7 +114,7 @@ def test_project():
     K = torch.tensor([[100.0, 0, 50.0], [0, 100.0, 40.0], [0, 0, 1]])
     w2c = torch.eye(4)
     pts = torch.tensor([[0.0, 0.0, 2.0], [0.98, 0.4, 2.0], [0.0, 0.0, -2.0], [5.0, 0.0, 1.0]])
-    inside, u, v, z = losses.project(pts, w2c, K, 100, 80)
+    inside, u, v, z = project(pts, w2c, K, 100, 80)
     assert inside.tolist() == [True, True, False, False]
     assert (u[:2].tolist(), v[:2].tolist()) == ([50, 99], [40, 60])
 
@@ -124,7 +126,7 @@ def test_grid_nearest_agrees_with_kdtree():
     g = torch.Generator().manual_seed(0)
     u, v = torch.rand(40000, generator=g) * 20, torch.rand(40000, generator=g) * 20
     cloud = torch.stack([u, v, 0.3 * torch.sin(u) + 0.01 * torch.randn(40000, generator=g)], -1)
-    lidar = losses.LidarCloud(cloud, k=8)
+    lidar = LidarCloud(cloud, k=8)
     near = cloud[:3000] + 0.05 * torch.randn(3000, 3, generator=g)
     far = torch.rand(3000, 3, generator=g) * torch.tensor([20.0, 20.0, 6.0]) + torch.tensor([0.0, 0.0, 1.0])
     for q, exact_share, max_rel in ((near, 0.99, 5.0), (far, 0.4, 0.1)):
@@ -159,7 +161,7 @@ def _plane_view(width=48, height=36, factor=2, offset=0.0):
     cloud = torch.stack([x * z, y * z, z], -1)
     depth = (plane(width, height, K) + offset).requires_grad_(True)
     covered = torch.ones(height, width, 1, dtype=torch.bool)
-    return depth, covered, K, torch.eye(4), prior, normal.clone(), losses.LidarCloud(cloud)
+    return depth, covered, K, torch.eye(4), prior, normal.clone(), LidarCloud(cloud)
 
 
 def test_geometric_losses_of_a_plane():

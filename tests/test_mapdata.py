@@ -11,8 +11,8 @@ import sys
 import numpy as np
 import pytest
 
-from regsplatfacto.data.submap import SubmapFormatError
-from reloc.mapdata import load_map, load_queries
+from splatmap.submap import SubmapFormatError
+from splatmap.mapdata import load_map, load_queries
 
 
 def test_load_map_and_queries(tiny_world):

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from regsplatfacto.geometry import rigid
+from splatmap.camera import rigid
 from reloc.eval.depth import DepthErrors
 from reloc.mvs.backend import SceneBounds, View
 from reloc.mvs.bounds import bounds_from_lidar

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from regsplatfacto.data.submap import load_submap
-from regsplatfacto.geometry import c2w_cv_from_gl, project_points, rigid, rotation_angle_deg, yaw_pitch_roll_matrix
+from splatmap.submap import load_submap
+from splatmap.camera import c2w_cv_from_gl, project_points, rigid, rotation_angle_deg, yaw_pitch_roll_matrix
 from reloc.pose.features import CachingMatcher, SiftMatcher, make_matcher
 from reloc.pose.pnp import (PnPConfig, Reference, estimate_pose_pnp, lift_keypoints, refine_pnp, reprojection_errors,
                             solve_pnp)  # fmt: skip

@@ -4,7 +4,7 @@ errors exactly at the thresholds, candidate selection, and the summary layout.""
 import numpy as np
 import pytest
 
-from regsplatfacto.geometry import invert_rigid, rigid, yaw_pitch_roll_matrix
+from splatmap.camera import invert_rigid, rigid, yaw_pitch_roll_matrix
 from reloc.eval.pose_recall import pose_errors, recall, recall_best_of, select
 from reloc.eval.report import summarise
 

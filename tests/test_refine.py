@@ -5,7 +5,7 @@ start that sees none of what the query sees it keeps the start and says so."""
 import numpy as np
 import pytest
 
-from regsplatfacto.geometry import rigid, rotation_angle_deg, yaw_pitch_roll_matrix
+from splatmap.camera import rigid, rotation_angle_deg, yaw_pitch_roll_matrix
 from reloc.pose.features import SiftMatcher
 from reloc.pose.refine import RefineConfig, refine_pose
 from reloc.world.config import PRESETS

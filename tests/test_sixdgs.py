@@ -7,9 +7,9 @@ import torch
 
 from benchmarks.gpu.bundle import strip_module
 from regsplatfacto.data.lidar_colours import colour_points
-from regsplatfacto.data.submap import load_submap, read_lidar
-from regsplatfacto.geometry import rotation_angle_deg
-from reloc.mapdata import load_map
+from splatmap.submap import load_submap, read_lidar
+from splatmap.camera import rotation_angle_deg
+from splatmap.mapdata import load_map
 from reloc.pose.backbone import PatchFeatures, make_backbone
 from reloc.pose.rays import RayConfig, RaySet
 from reloc.pose.scene import GaussianScene

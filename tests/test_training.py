@@ -24,7 +24,7 @@ import pytest
 import torch
 from plyfile import PlyData
 
-from regsplatfacto.data.ply import read_points_ply
+from splatmap.ply import read_points_ply
 from regsplatfacto.method_configs import VARIANTS
 from reloc.checkpoints import load_pipeline
 from reloc.eval.localize import METHODS
@@ -218,9 +218,9 @@ def test_recon_command(runs, tmp_path):
 def test_render_at_a_pose_is_the_keyframe_render(runs):
     """`TrainedSubmap.render` from a keyframe's OpenCV pose and intrinsics reproduces the
     model's own render of that keyframe camera (the GL/CV and intrinsics plumbing of the panels)."""
-    from regsplatfacto.geometry import c2w_cv_from_gl
+    from splatmap.camera import c2w_cv_from_gl
     from reloc.eval.localize import EvalConfig, TrainedSubmap
-    from reloc.mapdata import SubmapEntry
+    from splatmap.mapdata import SubmapEntry
 
     world = runs["regsplatfacto"].parents[4] / "world"
     sm = TrainedSubmap(runs["regsplatfacto"], SubmapEntry("submap_001", world / "submap_001", np.eye(4)), EvalConfig())

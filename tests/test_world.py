@@ -11,8 +11,8 @@ import sys
 import numpy as np
 from scipy import ndimage
 
-from regsplatfacto.data.submap import load_submap, read_lidar
-from regsplatfacto.geometry import (
+from splatmap.submap import load_submap, read_lidar
+from splatmap.camera import (
     c2w_cv_from_gl,
     c2w_gl_from_cv,
     invert_rigid,

@@ -1,1 +1,2 @@
-"""Submap data: the on-disk format, its validation, and the `metric-submap` nerfstudio dataparser."""
+"""The `metric-submap` nerfstudio dataparser, its dataset with MVS priors, and LiDAR seed colours (the
+submap format itself is `splatmap.submap`)."""

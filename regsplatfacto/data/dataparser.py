@@ -16,7 +16,7 @@ from nerfstudio.data.scene_box import SceneBox
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from regsplatfacto.data.lidar_colours import colour_points
-from regsplatfacto.data.submap import TRANSFORMS, Keyframe, Submap, SubmapFormatError, load_submap, read_lidar
+from splatmap.submap import TRANSFORMS, Keyframe, Submap, SubmapFormatError, load_submap, read_lidar
 
 
 @dataclass

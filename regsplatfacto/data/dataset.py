@@ -12,7 +12,7 @@ import torch
 from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatamanager, FullImageDatamanagerConfig
 from nerfstudio.data.datasets.base_dataset import InputDataset
 
-from regsplatfacto.data.submap import SubmapFormatError
+from splatmap.submap import SubmapFormatError
 
 
 def load_prior(path: Path, shape: tuple[int, ...], what: str) -> torch.Tensor:

@@ -31,9 +31,9 @@ from typing import Literal, Optional
 from rich.console import Console
 from rich.table import Table
 
-from regsplatfacto.data.submap import SubmapFormatError
+from splatmap.submap import SubmapFormatError
 from reloc.cli import config_file
-from reloc.mapdata import load_map
+from splatmap.mapdata import load_map
 from reloc.retrieval.descriptors import DEFAULT_DESCRIPTOR, DescriptorName
 
 

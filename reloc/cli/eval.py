@@ -15,7 +15,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from regsplatfacto.data.submap import SubmapFormatError
+from splatmap.submap import SubmapFormatError
 from reloc.cli import config_file
 from reloc.eval.localize import EvalConfig, TrainedSubmaps, evaluate
 from reloc.eval.panels import render_panels

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from rich.console import Console
 
-from regsplatfacto.data.submap import SubmapFormatError
+from splatmap.submap import SubmapFormatError
 from reloc.cli import config_file
 from reloc.retrieval.descriptors import DEFAULT_DESCRIPTOR, DescriptorName, make_descriptor
 from reloc.retrieval.index import IndexConfig

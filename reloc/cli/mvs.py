@@ -16,10 +16,10 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from regsplatfacto.data.submap import TRANSFORMS, SubmapFormatError
+from splatmap.submap import TRANSFORMS, SubmapFormatError
 from reloc.cli import config_file
 from reloc.eval.depth import DepthErrors
-from reloc.mapdata import load_map
+from splatmap.mapdata import load_map
 from reloc.mvs.consistency import ConsistencyConfig
 from reloc.mvs.fill import FillConfig
 from reloc.mvs.pipeline import MVSPipelineConfig, run_submap

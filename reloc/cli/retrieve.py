@@ -12,9 +12,9 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from regsplatfacto.data.submap import SubmapFormatError
+from splatmap.submap import SubmapFormatError
 from reloc.cli import config_file
-from reloc.mapdata import load_map, load_queries
+from splatmap.mapdata import load_map, load_queries
 from reloc.retrieval.descriptors import DEFAULT_DESCRIPTOR, DescriptorName, make_descriptor
 from reloc.retrieval.index import FrameIndex, IndexFormatError
 from reloc.retrieval.mapindex import default_index_dir

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from rich.console import Console
 
-from regsplatfacto.data.submap import SubmapFormatError
+from splatmap.submap import SubmapFormatError
 from reloc.cli import config_file
 from reloc.pose.backbone import make_backbone
 from reloc.pose.scene import GaussianScene

@@ -12,8 +12,8 @@ from rich.console import Console
 from rich.table import Table
 
 from regsplatfacto.data.dataparser import MetricSubmapDataParserConfig
-from regsplatfacto.data.submap import SubmapFormatError
-from reloc.mapdata import load_map, load_queries
+from splatmap.submap import SubmapFormatError
+from splatmap.mapdata import load_map, load_queries
 
 
 @dataclass

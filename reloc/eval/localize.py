@@ -23,9 +23,9 @@ import torch
 from PIL import Image
 from rich.progress import Progress
 
-from regsplatfacto.geometry import c2w_cv_from_gl, c2w_gl_from_cv
+from splatmap.camera import c2w_cv_from_gl, c2w_gl_from_cv
 from reloc.eval.pose_recall import pose_errors
-from reloc.mapdata import Query, SubmapEntry, load_map, load_queries
+from splatmap.mapdata import Query, SubmapEntry, load_map, load_queries
 from reloc.pose.backbone import make_backbone
 from reloc.pose.features import CachingMatcher, make_matcher
 from reloc.pose.pnp import PnPConfig, Reference, estimate_pose_pnp

@@ -18,10 +18,10 @@ import numpy as np
 from PIL import Image
 from rich.progress import track
 
-from regsplatfacto.geometry import c2w_cv_from_gl, invert_rigid
+from splatmap.camera import c2w_cv_from_gl, invert_rigid
 from reloc.eval.localize import TrainedSubmaps
 from reloc.eval.pose_recall import pick
-from reloc.mapdata import load_queries
+from splatmap.mapdata import load_queries
 
 
 def render_panels(records: list[dict], map_root: Path, submaps: TrainedSubmaps, out: Path,

@@ -13,7 +13,7 @@ from typing import Iterable, Optional, Sequence
 
 import numpy as np
 
-from regsplatfacto.geometry import rotation_angle_deg
+from splatmap.camera import rotation_angle_deg
 
 DEFAULT_THRESHOLDS: tuple[tuple[float, float], ...] = ((10.0, 15.0), (2.0, 10.0))
 

@@ -17,9 +17,9 @@ from nerfstudio.pipelines.base_pipeline import Pipeline
 from scipy.spatial import cKDTree
 
 from regsplatfacto.data.lidar_colours import colour_points
-from regsplatfacto.data.submap import load_submap, read_lidar
-from regsplatfacto.geometry import w2c_cv_from_c2w_gl
-from regsplatfacto.losses import points_from_depth
+from splatmap.submap import load_submap, read_lidar
+from splatmap.camera import w2c_cv_from_c2w_gl
+from splatmap.camera import points_from_depth
 
 MAX_POINTS_PER_VIEW = 50_000
 

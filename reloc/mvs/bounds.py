@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from regsplatfacto.geometry import project_points
+from splatmap.camera import project_points
 from reloc.mvs.backend import SceneBounds
 
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from regsplatfacto.losses import points_from_depth
+from splatmap.camera import points_from_depth
 
 
 @dataclass(frozen=True)

@@ -73,7 +73,7 @@ import torch
 import torch.nn.functional as F
 import torch.utils.model_zoo
 
-from regsplatfacto.geometry import invert_rigid
+from splatmap.camera import invert_rigid
 from reloc.mvs.backend import DepthPrediction, SceneBounds, View, scale_intrinsics
 
 ENV_CHECKPOINT = "RELOC_MVSA_CHECKPOINT"

@@ -21,8 +21,8 @@ from typing import Callable, Optional
 import numpy as np
 from PIL import Image
 
-from regsplatfacto.data.submap import Keyframe, load_submap, read_lidar
-from regsplatfacto.geometry import c2w_cv_from_gl
+from splatmap.submap import Keyframe, load_submap, read_lidar
+from splatmap.camera import c2w_cv_from_gl
 from reloc.eval.depth import DepthErrors
 from reloc.mvs.backend import MVSBackend, View
 from reloc.mvs.bounds import bounds_from_lidar

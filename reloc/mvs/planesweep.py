@@ -29,7 +29,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from regsplatfacto.losses import points_from_depth
+from splatmap.camera import points_from_depth
 from reloc.mvs.backend import DepthPrediction, SceneBounds, View, scale_intrinsics
 
 

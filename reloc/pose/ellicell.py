@@ -39,8 +39,8 @@ from typing import Literal, NamedTuple, Optional, Union
 import torch
 from torch import Tensor
 
-from regsplatfacto.geometry import w2c_cv_from_c2w_cv
-from regsplatfacto.losses import project
+from splatmap.camera import w2c_cv_from_c2w_cv
+from splatmap.camera import project
 from regsplatfacto.raster.projection import quat_to_rotmat
 
 PolarAxis = Union[Literal["shortest", "longest"], int]

@@ -28,8 +28,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from regsplatfacto.geometry import w2c_cv_from_c2w_cv
-from regsplatfacto.losses import project
+from splatmap.camera import w2c_cv_from_c2w_cv
+from splatmap.camera import project
 from regsplatfacto.raster import rasterization
 from reloc.pose.scene import GaussianScene
 

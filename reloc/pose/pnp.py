@@ -16,7 +16,7 @@ from typing import Literal, NamedTuple, Optional, Sequence
 import cv2
 import numpy as np
 
-from regsplatfacto.geometry import invert_rigid, rigid
+from splatmap.camera import invert_rigid, rigid
 
 from .features import Matcher, make_matcher
 

@@ -18,7 +18,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from regsplatfacto.geometry import rotation_angle_deg
+from splatmap.camera import rotation_angle_deg
 
 from .features import Matcher
 from .pnp import PnPConfig, Reference, estimate_pose_pnp

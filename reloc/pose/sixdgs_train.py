@@ -32,9 +32,9 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from torch import Tensor
 
-from regsplatfacto.data.submap import load_submap
-from regsplatfacto.geometry import c2w_cv_from_gl, w2c_cv_from_c2w_cv
-from regsplatfacto.losses import project
+from splatmap.submap import load_submap
+from splatmap.camera import c2w_cv_from_gl, w2c_cv_from_c2w_cv
+from splatmap.camera import project
 from reloc.pose.backbone import Backbone, PatchFeatures
 from reloc.pose.novel_views import NovelViewConfig, render_novel_views
 from reloc.pose.rays import RaySet, cast_rays

@@ -11,8 +11,8 @@ import faiss
 import torch
 from rich.progress import Progress
 
-from regsplatfacto.data.submap import load_submap
-from reloc.mapdata import load_map
+from splatmap.submap import load_submap
+from splatmap.mapdata import load_map
 from reloc.retrieval.descriptors import GlobalDescriptor
 from reloc.retrieval.index import FrameId, FrameIndex, IndexConfig
 

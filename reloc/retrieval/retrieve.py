@@ -7,7 +7,7 @@ from dataclasses import asdict
 
 from rich.progress import track
 
-from reloc.mapdata import Query
+from splatmap.mapdata import Query
 from reloc.retrieval.descriptors import GlobalDescriptor, load_images
 from reloc.retrieval.index import FrameIndex, IndexFormatError
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from regsplatfacto.geometry import yaw_pitch_roll_matrix
+from splatmap.camera import yaw_pitch_roll_matrix
 from reloc.world.terrain import HeightField
 
 

@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-from regsplatfacto.data.submap import Intrinsics
-from regsplatfacto.geometry import c2w_gl_from_cv, invert_rigid, rigid, yaw_pitch_roll_matrix
+from splatmap.submap import Intrinsics
+from splatmap.camera import c2w_gl_from_cv, invert_rigid, rigid, yaw_pitch_roll_matrix
 from reloc.world.albedo import Albedo
 from reloc.world.boulders import place_boulders
 from reloc.world.config import WorldConfig, to_dict

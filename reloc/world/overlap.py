@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from regsplatfacto.geometry import project_points
+from splatmap.camera import project_points
 from reloc.world.render import TerrainScene, pixel_rays
 
 

@@ -11,7 +11,7 @@ from typing import Callable
 
 import numpy as np
 
-from regsplatfacto.geometry import c2w_cv_from_gl
+from splatmap.camera import c2w_cv_from_gl
 from reloc.world.albedo import Albedo
 from reloc.world.config import WorldConfig
 from reloc.world.generate import build_terrain, world_rngs

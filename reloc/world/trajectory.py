@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from regsplatfacto.geometry import R_BODY_CAM_CV, rigid, yaw_pitch_roll_matrix
+from splatmap.camera import R_BODY_CAM_CV, rigid, yaw_pitch_roll_matrix
 from reloc.world.terrain import HeightField
 
 

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from regsplatfacto.data.ply import write_points_ply
-from regsplatfacto.data.submap import TRANSFORMS, Intrinsics
+from splatmap.ply import write_points_ply
+from splatmap.submap import TRANSFORMS, Intrinsics
 
 
 _NUMERIC_LIST = re.compile(r"\[\s+([-+0-9.eE,\s]+?)\s+\]")

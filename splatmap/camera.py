@@ -1,4 +1,4 @@
-"""Camera-frame conventions and pose helpers, with the convention in every name.
+"""Camera-frame conventions, pose helpers and projections, with the convention in every name.
 
 - OpenCV camera (`_cv`): x right, y down, z forward (gsplat, COLMAP, open3d ray casting).
 - OpenGL camera (`_gl`): x right, y up, looks along -z (nerfstudio, Blender).
@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from torch import Tensor
 
 # Right-multiplying a c2w by this flips the camera's y and z axes: OpenCV <-> OpenGL (self-inverse).
 CV_GL_FLIP = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -110,3 +111,44 @@ def w2c_cv_from_c2w_gl(c2w_gl: torch.Tensor) -> torch.Tensor:
     axes `[C, 3, 4]` or `[C, 4, 4]` (nerfstudio's cameras), inverted analytically."""
     flip = torch.tensor([1.0, -1.0, -1.0, 1.0], device=c2w_gl.device, dtype=c2w_gl.dtype)
     return w2c_cv_from_c2w_cv(c2w_gl[:, :3, :4] * flip)
+
+
+def points_from_depth(depth: Tensor, K: Tensor) -> Tensor:
+    """Camera-frame points `[H, W, 3]` (OpenCV) from z-depth `[H, W, 1]` and intrinsics `K [3, 3]`;
+    pixel centres at +0.5."""
+    h, w = depth.shape[:2]
+    v, u = torch.meshgrid(torch.arange(h, device=depth.device, dtype=depth.dtype) + 0.5,
+                          torch.arange(w, device=depth.device, dtype=depth.dtype) + 0.5, indexing="ij")  # fmt: skip
+    z = depth[..., 0]
+    return torch.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], dim=-1)
+
+
+def normals_from_depth(depth: Tensor, K: Tensor, valid: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """Camera-frame unit normals `[H, W, 3]` (OpenCV, facing the camera) by central differences of
+    the back-projected depth, and where they are defined `[H, W, 1]`: interior pixels whose four
+    neighbours are valid (and, if given, `valid` itself)."""
+    p = points_from_depth(depth, K)
+    dx = p[1:-1, 2:] - p[1:-1, :-2]  # along +u
+    dy = p[2:, 1:-1] - p[:-2, 1:-1]  # along +v
+    n = torch.cross(dy, dx, dim=-1)  # points towards the camera (-z) for a surface facing it
+    n = torch.nn.functional.normalize(n, dim=-1)
+    out = torch.zeros_like(p)
+    out[1:-1, 1:-1] = n
+    ok = torch.zeros(depth.shape, dtype=torch.bool, device=depth.device)
+    if valid is None:
+        valid = depth > 0
+    v = valid[..., 0]
+    ok[1:-1, 1:-1, 0] = v[1:-1, 1:-1] & v[1:-1, 2:] & v[1:-1, :-2] & v[2:, 1:-1] & v[:-2, 1:-1]
+    return out, ok
+
+
+def project(points: Tensor, w2c_cv: Tensor, K: Tensor, width: int, height: int, near: float = 0.1):
+    """`(inside [N] bool, pixel column [N], pixel row [N], z [N])` of submap-frame points `[N, 3]`:
+    inside = in front of the camera (z > near) and inside its image."""
+    pc = points @ w2c_cv[:3, :3].T + w2c_cv[:3, 3]
+    z = pc[:, 2]
+    zs = z.clamp_min(1e-6)
+    u = K[0, 0] * pc[:, 0] / zs + K[0, 2]
+    v = K[1, 1] * pc[:, 1] / zs + K[1, 2]
+    inside = (z > near) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    return inside, u.long().clamp(0, width - 1), v.long().clamp(0, height - 1), z

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from regsplatfacto.data.submap import Intrinsics, SubmapFormatError, parse_intrinsics
-from regsplatfacto.geometry import rotation_error
+from splatmap.submap import Intrinsics, SubmapFormatError, parse_intrinsics
+from splatmap.camera import rotation_error
 
 
 @dataclass(frozen=True)

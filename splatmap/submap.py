@@ -12,8 +12,8 @@ from typing import Optional
 import numpy as np
 from PIL import Image
 
-from regsplatfacto.data.ply import read_points_ply
-from regsplatfacto.geometry import rotation_error
+from splatmap.ply import read_points_ply
+from splatmap.camera import rotation_error
 
 TRANSFORMS = "transforms.json"
 
