@@ -1,20 +1,25 @@
-"""The device harness's guard on a carried gsplat extension (benchmarks/gpu/prebuilt_gsplat.py).
+"""The GPU benchmark harness (benchmarks/gpu/): its offline install and its guard on a prebuilt gsplat.
 
-A `.so` built on the CPU VM has never run on the device before a call; if it does not load or render
-there, `use` must leave no shim behind, so that gsplat JIT-builds from its sources, or stop with a
-message naming the fix when the installed wheel has none. On this CPU machine no `.so` can render,
-which is exactly the failing case.
+A gsplat `.so` built on another machine (build_gsplat.sh) has never run on the GPU machine before; if
+it does not load or render there, `prebuilt_gsplat.py use` must leave no shim behind, so that gsplat
+JIT-builds from its sources, or stop with a message naming the fix when the installed gsplat has
+none. On this CPU machine no `.so` can render, which is exactly the failing case. install.sh must
+install a wheelhouse with pip alone (`--no-index --find-links`), and run.sh must refuse steps it does
+not know.
 """
 
 import os
 import shutil
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 import gsplat
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "gpu" / "prebuilt_gsplat.py"
+ROOT = Path(__file__).resolve().parents[1]
+GPU = ROOT / "benchmarks" / "gpu"
+SCRIPT = GPU / "prebuilt_gsplat.py"
 
 
 def _use_broken_so(tmp_path: Path, sources: bool) -> tuple[Path, subprocess.CompletedProcess]:
@@ -23,8 +28,8 @@ def _use_broken_so(tmp_path: Path, sources: bool) -> tuple[Path, subprocess.Comp
                     ignore=None if sources else shutil.ignore_patterns("*.cu"))  # fmt: skip
     bad = tmp_path / "gsplat_cuda.so"
     bad.write_bytes(b"not an ELF file")
-    out = subprocess.run([sys.executable, str(SCRIPT), "use", str(site), str(bad)], capture_output=True, text=True,
-                         env={**os.environ, "PYTHONPATH": str(site)})  # fmt: skip
+    out = subprocess.run([sys.executable, str(SCRIPT), "use", str(site), str(bad)], check=False, capture_output=True,
+                         text=True, env={**os.environ, "PYTHONPATH": str(site)})  # fmt: skip
     return site, out
 
 
@@ -35,8 +40,65 @@ def test_a_broken_so_is_undone_when_gsplat_can_jit_build(tmp_path):
     assert not (site / "gsplat" / "csrc").exists()  # gsplat's own fallback applies again
 
 
-def test_a_broken_so_stops_with_the_fix_when_the_wheel_has_no_sources(tmp_path):
+def test_a_broken_so_stops_with_the_fix_when_gsplat_has_no_sources(tmp_path):
     site, out = _use_broken_so(tmp_path, sources=False)
     assert out.returncode == 1
-    assert "carry the full gsplat wheel" in out.stderr
+    assert "install the full gsplat wheel" in out.stderr
     assert not (site / "gsplat" / "csrc").exists()
+
+
+def _wheelhouse(tmp_path: Path) -> Path:
+    """A wheelhouse as wheelhouse.sh lays it out, holding one pure-Python wheel."""
+    wh = tmp_path / "wheelhouse"
+    (wh / "wheels").mkdir(parents=True)
+    files = {
+        "tinypkg/__init__.py": "VALUE = 42\n",
+        "tinypkg-0.1.dist-info/METADATA": "Metadata-Version: 2.1\nName: tinypkg\nVersion: 0.1\n",
+        "tinypkg-0.1.dist-info/WHEEL": "Wheel-Version: 1.0\nGenerator: test\nRoot-Is-Purelib: true\n"
+        "Tag: py3-none-any\n",
+    }
+    files["tinypkg-0.1.dist-info/RECORD"] = "".join(f"{n},,\n" for n in [*files, "tinypkg-0.1.dist-info/RECORD"])
+    with zipfile.ZipFile(wh / "wheels" / "tinypkg-0.1-py3-none-any.whl", "w") as z:
+        for name, text in files.items():
+            z.writestr(name, text)
+    (wh / "requirements.txt").write_text("# a comment, as in benchmarks/gpu/requirements.txt\ntinypkg==0.1\n")
+    return wh
+
+
+def _bash(script: str, **env: str) -> subprocess.CompletedProcess:
+    return subprocess.run(["bash", "-c", script], check=False, cwd=ROOT, capture_output=True, text=True,
+                          env={**os.environ, "PY": sys.executable, **env})  # fmt: skip
+
+
+def test_install_puts_the_wheelhouse_on_the_path_without_an_index(tmp_path):
+    wh, work = _wheelhouse(tmp_path), tmp_path / "work"
+    check = '. benchmarks/gpu/install.sh && "$PY" -c "import tinypkg; print(tinypkg.VALUE, tinypkg.__file__)"'
+    out = _bash(check, WHEELHOUSE=str(wh), WORK=str(work), PIP_INDEX_URL="http://127.0.0.1:9/unreachable")
+    assert out.returncode == 0, out.stderr
+    value, path = out.stdout.split()
+    assert value == "42" and Path(path).resolve().is_relative_to((work / "site").resolve())
+    assert (work / "site" / ".installed").exists()
+    (wh / "wheels" / "tinypkg-0.1-py3-none-any.whl").unlink()  # sourced again, it installs nothing
+    assert _bash(check, WHEELHOUSE=str(wh), WORK=str(work)).returncode == 0
+
+
+def test_install_names_wheelhouse_sh_when_there_is_no_wheelhouse(tmp_path):
+    out = _bash(". benchmarks/gpu/install.sh", WHEELHOUSE=str(tmp_path), WORK=str(tmp_path / "work"))
+    assert out.returncode != 0
+    assert "benchmarks/gpu/wheelhouse.sh" in out.stderr
+    assert not (tmp_path / "work" / "site").exists()
+
+
+def test_run_records_the_environment_and_refuses_an_unknown_step(tmp_path):
+    out = _bash("bash benchmarks/gpu/run.sh parity-typo", SKIP_INSTALL="1", OUT=str(tmp_path / "out"),
+                WORK=str(tmp_path / "work"))  # fmt: skip
+    assert out.returncode == 2
+    assert "unknown step parity-typo" in out.stderr
+    env = (tmp_path / "out" / "environment.txt").read_text()
+    assert env.startswith("date: ") and "\ncode: " in env and "torch" in env
+
+
+def test_the_harness_scripts_parse():
+    for script in sorted(GPU.glob("*.sh")):
+        out = subprocess.run(["bash", "-n", str(script)], check=False, capture_output=True, text=True)
+        assert out.returncode == 0, f"{script.name}: {out.stderr}"

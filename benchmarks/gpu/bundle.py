@@ -1,10 +1,10 @@
-"""Pack one submap of a synthetic world, with the world's queries relevant to it, small enough to
-carry to the GPU machine; unpack it there as a one-submap world.
+"""Pack one submap of a synthetic world, with the world's queries relevant to it, into a compact bundle
+for the GPU machine (a wheelhouse's bundles/); unpack it there as a one-submap world.
 
-    python -m benchmarks.gpu.bundle pack WORLD submap_010 .gpu/bench/submap_010
-    python -m benchmarks.gpu.bundle unpack .gpu/bench/submap_010 /tmp/world    # -> /tmp/world/submap_010
-    python -m benchmarks.gpu.bundle submap .gpu/bench/submap_010               # prints the submap's name
-    python -m benchmarks.gpu.bundle module RUN/sixdgs/effnet_lite0.pt .gpu6/effnet_lite0_paper.pt
+    python -m benchmarks.gpu.bundle pack WORLD submap_010 WHEELHOUSE/bundles/submap_010
+    python -m benchmarks.gpu.bundle unpack WHEELHOUSE/bundles/submap_010 /tmp/world   # -> /tmp/world/submap_010
+    python -m benchmarks.gpu.bundle submap WHEELHOUSE/bundles/submap_010              # prints the submap's name
+    python -m benchmarks.gpu.bundle module RUN/sixdgs/effnet_lite0.pt WHEELHOUSE/demo/effnet_lite0_paper.pt
 
 Packing keeps the submap's images, LiDAR and transforms.json (without links to MVS priors), and
 stores its exact depth as 16-bit PNG millimetres (48 KB instead of 1.4 MB a frame at 688x512). It

@@ -1,15 +1,16 @@
-"""Build gsplat's CUDA extension once and make an installed gsplat use it instead of JIT-compiling (~4 min).
+"""Build gsplat's CUDA extension once and make an installed gsplat use it instead of JIT-compiling it.
 
-    python benchmarks/gpu/prebuilt_gsplat.py build OUT.so              # JIT-build (timed), copy the .so to OUT.so
-    python benchmarks/gpu/prebuilt_gsplat.py use SITE_PACKAGES path/to/gsplat_cuda.so  # if it renders here
+    python benchmarks/gpu/prebuilt_gsplat.py build OUT.so                          # JIT-build (timed), copy to OUT.so
+    python benchmarks/gpu/prebuilt_gsplat.py use SITE_PACKAGES path/to/gsplat_cuda.so   # if it renders here
 
 `build` imports gsplat's extension, which JIT-compiles it on first use (into TORCH_EXTENSIONS_DIR) and
-loads it against torch's libraries, so a `.so` that comes out also links. `use`: gsplat first tries
+loads it against torch's libraries, so a `.so` that comes out also links (build_gsplat.sh runs it on a
+machine without a GPU; run.sh's `build` step on the GPU machine). `use`: gsplat first tries
 `from gsplat import csrc` (its ahead-of-time build); this writes a `gsplat/csrc` package that loads the
 given .so (built for the same torch and CUDA) under its own module name, `gsplat_cuda`, then renders a
 few Gaussians with it. If that fails (a .so built elsewhere that does not load or run here), it removes
 the `gsplat/csrc` package again so that gsplat falls back to its JIT build, and exits 1 when the
-installed wheel has no CUDA sources to build from (a slim wheel: carry the full one).
+installed gsplat has no CUDA sources to build from.
 """
 
 import shutil
@@ -63,14 +64,14 @@ def use(site: Path, so: Path) -> None:
     pkg = site / "gsplat" / "csrc"
     pkg.mkdir(exist_ok=True)
     (pkg / "__init__.py").write_text(SHIM.format(so=str(so.resolve())))
-    if subprocess.run([sys.executable, "-c", RENDER_TEST]).returncode == 0:
+    if subprocess.run([sys.executable, "-c", RENDER_TEST], check=False).returncode == 0:
         print(f"gsplat will load {so.resolve()}")
         return
     shutil.rmtree(pkg)
     if not list((site / "gsplat" / "cuda" / "csrc").glob("*.cu")):
         raise SystemExit(f"the prebuilt .so does not render, and {site}/gsplat has no CUDA sources to JIT-build "
-                         "from (a slim wheel): carry the full gsplat wheel (.whl)")
-    print("the prebuilt .so does not render: gsplat will JIT-build its extension instead (~195 s)")
+                         "from: install the full gsplat wheel (with gsplat/cuda/csrc)")
+    print("the prebuilt .so does not render: gsplat will JIT-build its extension instead (a few minutes)")
 
 
 if __name__ == "__main__":
