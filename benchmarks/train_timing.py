@@ -139,7 +139,7 @@ class _WindowProfiler:
         launches = sum(e.count for e in events if "LaunchKernel" in e.key) / self.steps
         ops = sum(e.count for e in events if e.key.startswith("aten::")) / self.steps
         lines = [f"--- profile of steps {self.start}..{self.start + self.steps - 1} ---",
-                 f"per step: wall {1e3 * wall_s:.2f} ms (under the profiler), kernels {kernels / 1e3:.2f} ms of device time, "
+                 f"per step: wall {1e3 * wall_s:.2f} ms (under the profiler), kernels {kernels / 1e3:.2f} ms of GPU kernel time, "
                  f"{launches:.0f} kernel launches, {ops:.0f} aten ops"]  # fmt: skip
         # cpu_time_total ranks the enclosing ranges (regsplatfacto's losses, Optimizer.step, backward)
         sort = ["cpu_time_total", "self_cpu_time_total"] + (["self_cuda_time_total"] if cuda else [])

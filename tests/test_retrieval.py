@@ -261,7 +261,7 @@ def test_index_and_retrieve_commands(tiny_world, tmp_path):
 def test_default_descriptor_beats_chance_on_tiny(tiny_world):
     """Every other keyframe is indexed, the rest are queries; truth is the query frame's own submap.
     (The world's revisit queries look back along the path or cross it, where no global descriptor
-    here does much better than chance: docs/benchmarks.md#retrieval.)"""
+    here does much better than chance: docs/results.md#retrieval.)"""
     ids, paths = map_keyframes(tiny_world)
     descriptor = make_descriptor(DEFAULT_DESCRIPTOR)
     d = descriptor.describe(paths)

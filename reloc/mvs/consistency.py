@@ -20,8 +20,8 @@ from splatmap.camera import points_from_depth
 @dataclass(frozen=True)
 class ConsistencyConfig:
     min_views: int = 1
-    """Neighbours that must agree. 1 with the plane sweep's speckle filter keeps ~1.5x the pixels
-    of 2 at a similar AbsRel on the synthetic worlds (docs/benchmarks.md)."""
+    """Neighbours that must agree. With hole filling, 1 covers 62.4 % of `small`'s ground truth
+    against 47.3 % with 2, at AbsRel 0.037 against 0.033 (docs/results.md, "MVS priors")."""
     max_reprojection_px: float = 1.0
     """Round-trip pixel distance, at the reference's resolution."""
     max_relative_depth: float = 0.05

@@ -33,7 +33,7 @@ class FillConfig:
     """Quarters that must pass `min_quadrant_support`: 4 fills only surrounded holes; 3 also
     fills along concave or ragged edges of the data (a pass then reaches at most the window's
     half-size past them). On `small`, 3 fills 62 % of the ground truth against 56 % with 4, at
-    the same AbsRel (docs/benchmarks.md)."""
+    the same AbsRel (docs/results.md, "MVS priors")."""
     max_residual: float = 0.04
     """RMS residual of the plane fit in inverse depth, relative to the fitted inverse depth."""
     passes: int = 3

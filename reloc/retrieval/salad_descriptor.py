@@ -15,7 +15,7 @@ from reloc.retrieval.weights import find_weights, load_into, read_state_dict, sh
 SALAD_FILE = "dino_salad.ckpt"
 SALAD_ENV = "RELOC_SALAD_WEIGHTS"
 SALAD_HINT = (
-    "This machine cannot download it. Copy dino_salad.ckpt (release v1.0.0 of the SALAD project, "
+    "This machine cannot download it. Copy dino_salad.ckpt (version v1.0.0 of the SALAD project, "
     "serizba/salad, or a torch hub cache where it was fetched before) from a machine with internet, then "
     f"pass --weights PATH or set ${SALAD_ENV} (file or folder), or put it in the torch hub cache. "
     "Without it, use an offline descriptor: --descriptor effnet_gem (package-shipped weights) or "
