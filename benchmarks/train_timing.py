@@ -30,8 +30,8 @@ def _patch_nerfstudio_for_offline_splatfacto() -> None:
     from nerfstudio.data.dataparsers.nerfstudio_dataparser import Nerfstudio
     from nerfstudio.models.splatfacto import SplatfactoModel
 
+    from regsplatfacto.upstream import SplatfactoBase, offline_lpips
     from splatmap.ply import read_points_ply
-    from regsplatfacto.model import RegSplatfactoModel, offline_lpips
 
     def load_points(self, ply_file_path, transform_matrix, scale_factor):
         xyz, _ = read_points_ply(ply_file_path)
@@ -47,7 +47,7 @@ def _patch_nerfstudio_for_offline_splatfacto() -> None:
 
     Nerfstudio._load_3D_points = load_points
     SplatfactoModel.populate_modules = populate_offline
-    SplatfactoModel.k_nearest_sklearn = RegSplatfactoModel.k_nearest_sklearn  # exact kNN without scikit-learn
+    SplatfactoModel.k_nearest_sklearn = SplatfactoBase.k_nearest_sklearn  # exact kNN without scikit-learn
 
 
 def _override(config, assignments: list[str]) -> None:

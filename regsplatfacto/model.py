@@ -4,30 +4,26 @@ LiDAR-seeded Gaussians (paper Sec. III-B). One class serves every ablation varia
 differ only in their config (regsplatfacto/method_configs.py).
 
 Renders through `regsplatfacto.raster.rasterization`: gsplat's CUDA kernels on a GPU, the
-pure-PyTorch reference on a CPU.
+pure-PyTorch reference on a CPU. What it overrides of splatfacto's internals is in
+regsplatfacto/upstream.py (`SplatfactoBase`).
 """
 
 from __future__ import annotations
 
-import contextlib
 import functools
 from dataclasses import dataclass, field
-from typing import Dict, Literal, Type, Union
+from typing import Dict, Literal, Optional, Tuple, Type, Union
 
-import numpy as np
 import torch
-from nerfstudio.cameras.cameras import Cameras
-from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoModelConfig
-from scipy.spatial import cKDTree
+from nerfstudio.models.splatfacto import SplatfactoModelConfig
 
 from regsplatfacto import losses
 from regsplatfacto.fused import FusedSSIM
-from splatmap.camera import w2c_cv_from_c2w_gl
-from splatmap.lidar import LidarCloud
 from regsplatfacto.graphs import GraphCache
-from regsplatfacto.lpips import OfflineLPIPS
 from regsplatfacto.raster import rasterization, render_expected_depth
-from regsplatfacto.sync_free import PSNR, SyncFreeDefaultStrategy
+from regsplatfacto.sync_free import PSNR
+from regsplatfacto.upstream import SplatfactoBase, SyncFreeDefaultStrategy
+from splatmap.lidar import LidarCloud
 
 
 @dataclass
@@ -85,21 +81,7 @@ class RegSplatfactoModelConfig(SplatfactoModelConfig):
     splatfacto assumes poses normalised to [-1, 1]."""
 
 
-@contextlib.contextmanager
-def offline_lpips():
-    """splatfacto's `populate_modules` builds torchmetrics' LPIPS, which downloads AlexNet at once;
-    build the offline one in its place."""
-    import torchmetrics.image.lpip as lpip
-
-    original = lpip.LearnedPerceptualImagePatchSimilarity
-    lpip.LearnedPerceptualImagePatchSimilarity = OfflineLPIPS
-    try:
-        yield
-    finally:
-        lpip.LearnedPerceptualImagePatchSimilarity = original
-
-
-class RegSplatfactoModel(SplatfactoModel):
+class RegSplatfactoModel(SplatfactoBase):
     config: RegSplatfactoModelConfig
 
     def populate_modules(self):
@@ -117,23 +99,12 @@ class RegSplatfactoModel(SplatfactoModel):
         if max(cfg.depth_loss_weight, cfg.normal_loss_weight, cfg.chamfer_weight) > 0 and not cfg.output_depth_during_training:
             raise ValueError("the MVS and Chamfer losses need the rendered depth: set "
                              "--pipeline.model.output-depth-during-training True or turn those losses off")  # fmt: skip
-        # Seeds go to splatfacto without colours (its colour branch calls .cuda()); colours are set below.
-        colours = None
         if cfg.lidar_init and self.seed_points is not None:
             xyz, colours = self.seed_points
-            self.seed_points = (xyz, colours[:0])
         else:
             lo, hi = self.scene_box.aabb
-            xyz = lo + (hi - lo) * torch.rand(cfg.num_random, 3)
-            self.seed_points = (xyz, torch.zeros(0, 3, dtype=torch.uint8))
-        cfg_random_init, cfg.random_init = cfg.random_init, False
-        with offline_lpips():
-            super().populate_modules()
-        cfg.random_init = cfg_random_init
-        if colours is not None and len(colours):
-            rgb = colours.float() / 255.0
-            dc = RGB2SH(rgb) if cfg.sh_degree > 0 else torch.logit(rgb, eps=1e-10)
-            self.gauss_params["features_dc"].data.copy_(dc)
+            xyz, colours = lo + (hi - lo) * torch.rand(cfg.num_random, 3), None
+        self.populate_splatfacto(xyz, colours)
 
         self.lidar = LidarCloud(meta["lidar_xyz"]) if "lidar_xyz" in meta else None
         # The same densification and metrics, without making every training step wait for the GPU,
@@ -149,13 +120,6 @@ class RegSplatfactoModel(SplatfactoModel):
         self._view = None
         self.loss_graphs = GraphCache(enabled=cfg.cuda_graphs)
 
-    def k_nearest_sklearn(self, x: torch.Tensor, k: int):
-        """splatfacto's initial-scale neighbours, by scipy's KD-tree (exact, like scikit-learn's,
-        faster here, and scikit-learn is not a nerfstudio dependency): distances and indices `[N, k]`."""
-        pts = x.detach().cpu().numpy()
-        dist, idx = cKDTree(pts).query(pts, k=k + 1)
-        return dist[:, 1:].astype(np.float32), idx[:, 1:].astype(np.float32)
-
     def step_cb(self, optimizers, step):
         super().step_cb(optimizers, step)
         if self.config.metric_scale and "means" in optimizers.optimizers:
@@ -168,46 +132,18 @@ class RegSplatfactoModel(SplatfactoModel):
                 for group in optimizers.optimizers["means"].param_groups:
                     group["lr"] = base
 
-    def get_outputs(self, camera: Cameras) -> Dict[str, Union[torch.Tensor, list]]:
-        """splatfacto's `get_outputs`, with the device-neutral dispatch instead of gsplat's CUDA
-        rasterizer and `.cuda()` calls, and the view kept for the geometric losses."""
-        if not isinstance(camera, Cameras):
-            return {}
-        if self.training:
-            assert camera.shape[0] == 1, "Only one camera at a time"
-            c2w_gl = self.camera_optimizer.apply_to_camera(camera)
-        else:
-            c2w_gl = camera.camera_to_worlds
-        if self.crop_box is not None and not self.training:
-            crop = self.crop_box.within(self.means).squeeze()
-            if crop.sum() == 0:
-                return self.get_empty_outputs(int(camera.width.item()), int(camera.height.item()), self.background_color)
-        else:
-            crop = slice(None)
-        colors = torch.cat((self.features_dc[crop][:, None, :], self.features_rest[crop]), dim=1)
-        if self.config.sh_degree > 0:
-            sh_degree = min(self.step // self.config.sh_degree_interval, self.config.sh_degree)
-        else:
-            colors, sh_degree = torch.sigmoid(colors).squeeze(1), None
-
-        scale = self._get_downscale_factor()
-        camera.rescale_output_resolution(1 / scale)
-        viewmat = w2c_cv_from_c2w_gl(c2w_gl)
-        K = camera.get_intrinsics_matrices().to(self.device)
-        size_hw = (camera.metadata or {}).get("image_size_hw")  # host ints from the datamanager: no sync
-        if size_hw is not None:  # as rescale_output_resolution rounds (down), for a power-of-two scale
-            H, W = size_hw[0] // scale, size_hw[1] // scale
-        else:
-            W, H = int(camera.width.item()), int(camera.height.item())
-        self.last_size = (H, W)
-        camera.rescale_output_resolution(scale)
-        with_depth = self.config.output_depth_during_training or not self.training
+    def render(
+        self, crop: Union[torch.Tensor, slice], colors: torch.Tensor, sh_degree: Optional[int], viewmat: torch.Tensor,
+        K: torch.Tensor, width: int, height: int, with_depth: bool,
+    ) -> Tuple[torch.Tensor, torch.Tensor, Optional[torch.Tensor]]:
+        """Through the device-neutral dispatch, with depth in a pass of its own for the photometric
+        densification statistic, and the view kept for the geometric losses."""
         depth_pass = self.training and with_depth and self.config.densify_gradient == "photometric"
         render_mode = "RGB+ED" if with_depth and not depth_pass else "RGB"
         render, alpha, self.info = rasterization(
             means=self.means[crop], quats=self.quats[crop], scales=torch.exp(self.scales[crop]),
             opacities=torch.sigmoid(self.opacities[crop]).squeeze(-1), colors=colors, viewmats=viewmat, Ks=K,
-            width=W, height=H, packed=False, near_plane=0.01, far_plane=1e10, render_mode=render_mode,
+            width=width, height=height, packed=False, near_plane=0.01, far_plane=1e10, render_mode=render_mode,
             sh_degree=sh_degree, sparse_grad=False, absgrad=self.strategy.absgrad,
             rasterize_mode=self.config.rasterize_mode, backend=self.config.rasterizer,
         )  # fmt: skip
@@ -221,15 +157,7 @@ class RegSplatfactoModel(SplatfactoModel):
         if self.training:
             self.strategy.step_pre_backward(self.gauss_params, self.optimizers, self.strategy_state, self.step, self.info)
             self._view = (K[0], viewmat[0])  # intrinsics at this resolution, w2c (OpenCV)
-        background = self._get_background_color()
-        rgb = torch.clamp(render[..., :3] + (1 - alpha) * background, 0.0, 1.0)
-        if self.config.use_bilateral_grid and self.training and camera.metadata and "cam_idx" in camera.metadata:
-            rgb = self._apply_bilateral_grid(rgb, camera.metadata["cam_idx"], H, W)
-        if depth is not None:
-            depth = torch.where(alpha > 0, depth, depth.detach().max()).squeeze(0)
-        if background.shape[0] == 3 and not self.training:
-            background = background.expand(H, W, 3)
-        return {"rgb": rgb.squeeze(0), "depth": depth, "accumulation": alpha.squeeze(0), "background": background}
+        return render[..., :3], alpha, depth
 
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, torch.Tensor]:
         loss = super().get_loss_dict(outputs, batch, metrics_dict)
@@ -246,7 +174,7 @@ class RegSplatfactoModel(SplatfactoModel):
         weight = losses.chamfer_weight(self.step, cfg.chamfer_start, cfg.chamfer_end, cfg.chamfer_weight)
         terms = losses.GeometricTerms(
             depth_weight=cfg.depth_loss_weight, normal_weight=cfg.normal_loss_weight, chamfer=weight > 0,
-            factor=self._get_downscale_factor(), chamfer_samples=cfg.chamfer_samples,
+            factor=self.downscale_factor(), chamfer_samples=cfg.chamfer_samples,
             chamfer_reduction=cfg.chamfer_reduction, completeness_weight=cfg.completeness_weight,
         )  # fmt: skip
         if not terms.names:

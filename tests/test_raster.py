@@ -14,7 +14,7 @@ from gsplat.strategy import DefaultStrategy
 from regsplatfacto.raster import rasterization, rasterization_torch, render_expected_depth
 from regsplatfacto.raster.projection import project_gaussians
 from regsplatfacto.raster.sh import sh_bases
-from regsplatfacto.sync_free import SyncFreeDefaultStrategy
+from regsplatfacto.upstream import SyncFreeDefaultStrategy
 from tests.raster_oracle import gsplat_projection, naive_render
 
 

@@ -12,6 +12,7 @@ import torch
 from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatamanager, FullImageDatamanagerConfig
 from nerfstudio.data.datasets.base_dataset import InputDataset
 
+from regsplatfacto.upstream import PriorCachingDatamanager
 from splatmap.submap import SubmapFormatError
 
 
@@ -44,19 +45,11 @@ class RegDataset(InputDataset):
         return out
 
 
-class RegDatamanager(FullImageDatamanager[RegDataset]):
-    """`FullImageDatamanager` over `RegDataset` (the generic argument picks the dataset class)."""
+class RegDatamanager(PriorCachingDatamanager, FullImageDatamanager[RegDataset]):
+    """`FullImageDatamanager` over `RegDataset` (the generic argument picks the dataset class), with
+    the priors cached on the model's device beside the images."""
 
-    def _load_images(self, split, cache_images_device):
-        # nerfstudio moves only the images to the model's device when caching ("gpu" means that
-        # device); move the priors with them instead of copying them at every step.
-        data = super()._load_images(split, cache_images_device)
-        if cache_images_device == "gpu":
-            for d in data:
-                for key in ("depth_prior", "normal_prior"):
-                    if key in d:
-                        d[key] = d[key].to(self.device)
-        return data
+    device_keys = ("depth_prior", "normal_prior")
 
     def next_train(self, step: int):
         """nerfstudio's next training view, with its image size as host ints in the camera's

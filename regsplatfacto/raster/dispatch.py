@@ -121,12 +121,9 @@ def render_expected_depth(meta: Dict, backend: Backend = "auto") -> Tuple[Tensor
     if resolve_backend(backend, means2d.is_cuda) == "gsplat":
         if "flatten_ids" not in meta:
             raise ValueError("meta comes from the torch rasterizer; render its depth with backend='torch'")
-        from gsplat.cuda._wrapper import rasterize_to_pixels
+        from regsplatfacto.upstream import rasterize_to_pixels  # gsplat's, private: loaded on CUDA paths only
 
-        render, alpha = rasterize_to_pixels(
-            means2d, meta["conics"], depths, meta["opacities"], width, height, meta["tile_size"],
-            meta["isect_offsets"], meta["flatten_ids"], packed=meta["camera_ids"] is not None,
-        )  # fmt: skip
+        render, alpha = rasterize_to_pixels(means2d, depths, meta)
     else:
         if "flatten_ids" in meta:
             raise ValueError("meta comes from gsplat; render its depth with backend='gsplat' or 'auto'")

@@ -1,0 +1,293 @@
+"""Every use of gsplat's and nerfstudio's private internals, in one place, for exactly one release of each.
+
+regsplatfacto extends splatfacto (nerfstudio) and gsplat's `DefaultStrategy` where they offer no
+public hook: it overrides private methods, mirrors private code, and calls private functions. Those
+change between releases without notice, so they are all here, each with a docstring naming the
+upstream code it mirrors or replaces and why, and this module refuses to import against any other
+release than `SUPPORTED` (pyproject.toml pins the same). Porting to a new release means re-reading
+the upstream code named here and updating `SUPPORTED`; the rest of regsplatfacto reaches upstream
+privates only through this module.
+
+- gsplat: `SyncFreeDefaultStrategy` (`DefaultStrategy._update_state`, `_grow_gs`) and
+  `rasterize_to_pixels` (`gsplat.cuda._wrapper`).
+- nerfstudio: `SplatfactoBase` (splatfacto's `populate_modules` seeding, `get_outputs`,
+  `k_nearest_sklearn`, `_get_downscale_factor`, `_get_background_color`, `_apply_bilateral_grid`),
+  `offline_lpips` and `PriorCachingDatamanager` (`FullImageDatamanager._load_images`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.metadata
+from dataclasses import dataclass, fields
+from typing import Any
+
+SUPPORTED = {"gsplat": "1.4.0", "nerfstudio": "1.1.5"}
+"""The releases whose internals this module mirrors (pyproject.toml pins the same)."""
+
+
+def check_versions() -> None:
+    """Raise ImportError unless the installed gsplat and nerfstudio are the `SUPPORTED` releases
+    (a local build label such as gsplat's `1.4.0+pt24cu124` counts as its release)."""
+    installed = {}
+    for name in SUPPORTED:
+        try:
+            installed[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            installed[name] = "not installed"
+    if any(installed[name].split("+")[0] != version for name, version in SUPPORTED.items()):
+        want = ", ".join(f"{n} {v}" for n, v in SUPPORTED.items())
+        have = ", ".join(f"{n} {v}" for n, v in installed.items())
+        pins = " ".join(f"{n}=={v}" for n, v in SUPPORTED.items())
+        raise ImportError(f"regsplatfacto/upstream.py overrides private internals of {want} only; installed: {have}. "
+                          f"Fix: pip install {pins}")  # fmt: skip
+
+
+check_versions()  # before importing them: another release may fail to import, or import and misbehave
+
+import numpy as np
+import torch
+from gsplat.strategy import DefaultStrategy
+from nerfstudio.cameras.cameras import Cameras
+from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatamanager
+from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel
+from scipy.spatial import cKDTree
+from torch import Tensor
+
+from regsplatfacto.lpips import OfflineLPIPS
+from regsplatfacto.raster.projection import EPS2D
+from regsplatfacto.sync_free import footprint_radius
+from splatmap.camera import w2c_cv_from_c2w_gl
+
+# --- gsplat -------------------------------------------------------------------------------------------
+
+
+def rasterize_to_pixels(means2d: Tensor, features: Tensor, meta: dict) -> tuple[Tensor, Tensor]:
+    """`features [C, N, D]` (or `[nnz, D]` packed) composited over the projection and tile lists that
+    a `gsplat.rasterization` call left in `meta`: `(render [C, H, W, D], alpha [C, H, W, 1])`.
+
+    gsplat 1.4.0's public API only renders from 3D Gaussians (projecting them again); compositing
+    other features over an earlier projection needs its private `gsplat.cuda._wrapper.
+    rasterize_to_pixels`, called here as its `rasterization` calls it. Imported on call, so that
+    CPU-only paths never load gsplat's CUDA side."""
+    from gsplat.cuda._wrapper import rasterize_to_pixels as gsplat_rasterize_to_pixels
+
+    return gsplat_rasterize_to_pixels(
+        means2d, meta["conics"], features, meta["opacities"], meta["width"], meta["height"], meta["tile_size"],
+        meta["isect_offsets"], meta["flatten_ids"], packed=meta["camera_ids"] is not None,
+    )  # fmt: skip
+
+
+@dataclass
+class SyncFreeDefaultStrategy(DefaultStrategy):
+    """`DefaultStrategy` whose running statistics (screen-space gradient norm, view count and the
+    largest normalised 2D radius of every Gaussian) are masked sums rather than index_add over the
+    visible set, for unpacked rasterization (`packed=False`, as regsplatfacto renders).
+
+    The radius is the Gaussian's own 3-sigma radius (`footprint_radius`), without the `eps2d` blur
+    that gsplat's `radii` include. That blur puts a floor of 2 px under every radius, and gsplat
+    splits (before `refine_scale2d_stop_iter`) every Gaussian whose radius exceeds `grow_scale2d`
+    (5 %) of the image's long side: at splatfacto's quarter resolution of a 96-px-wide image
+    (24 px), that is every Gaussian in view, at every refinement, and the count doubles each time
+    however small the Gaussians get (107 k at step 1,000, 1.3 M at step 1,400 on `tiny`).
+
+    If `info` holds `depth_pass_key` (the `means2d_depth` of `raster.render_expected_depth`), the
+    statistic takes that pass's retained gradient out of `means2d.grad`, so it measures the colour
+    pass alone; `absgrad` needs no correction (the depth pass does not write `means2d.absgrad`)."""
+
+    depth_pass_key: str = "means2d_depth"
+    eps2d: float = EPS2D
+    """The blur the rasterizer adds to every 2D covariance (gsplat's and `raster.rasterization`'s
+    default, which regsplatfacto renders with); the footprint radius leaves it out."""
+    max_gaussians: int = 0
+    """A budget: at each refinement only the candidates with the largest mean gradient grow
+    (duplicate or split) that keep the count within it; 0: no budget (gsplat's behaviour)."""
+
+    @classmethod
+    def from_strategy(cls, strategy: DefaultStrategy, **changes) -> SyncFreeDefaultStrategy:
+        return cls(**{f.name: getattr(strategy, f.name) for f in fields(DefaultStrategy)}, **changes)
+
+    @torch.no_grad()
+    def _grow_gs(self, params, optimizers, state: dict[str, Any], step: int):
+        """gsplat 1.4.0's `DefaultStrategy._grow_gs` (duplicate and split the candidates), first
+        holding the count to `max_gaussians` (`_hold_to_budget`): gsplat has no budget."""
+        if self.max_gaussians > 0:
+            self._hold_to_budget(params, state, step)
+        return super()._grow_gs(params, optimizers, state, step)
+
+    def _hold_to_budget(self, params, state: dict[str, Any], step: int) -> None:
+        """Clear the running statistics of the growth candidates that would take the count past
+        `max_gaussians`, lowest mean gradient first, so that gsplat's `_grow_gs` (which reads them
+        and has them reset after the refinement) passes them over. The candidates are chosen as
+        gsplat 1.4.0's `_grow_gs` chooses them: a duplicate adds one Gaussian, a split one (two
+        replace one); a Gaussian can be both."""
+        grads = state["grad2d"] / state["count"].clamp_min(1)
+        high = grads > self.grow_grad2d
+        small = torch.exp(params["scales"]).max(dim=-1).values <= self.grow_scale3d * state["scene_scale"]
+        split = high & ~small
+        if step < self.refine_scale2d_stop_iter:
+            split = split | (state["radii"] > self.grow_scale2d)
+        cost = (high & small).long() + split.long()  # Gaussians each candidate adds
+        order = torch.argsort(torch.where(cost > 0, grads, -1.0), descending=True)
+        room = max(self.max_gaussians - len(grads), 0)
+        over = order[torch.cumsum(cost[order], 0) > room]
+        state["grad2d"][over] = 0.0
+        if step < self.refine_scale2d_stop_iter:
+            state["radii"][over] = 0.0
+
+    def _update_state(self, params, state: dict[str, Any], info: dict[str, Any], packed: bool = False):
+        """Replaces gsplat 1.4.0's `DefaultStrategy._update_state` (called by `step_post_backward`):
+        the same gradient and count sums, masked instead of gathered with `torch.where` (whose
+        data-dependent shape makes the host wait for the GPU), the colour pass's gradient alone when
+        depth had a pass of its own, and the footprint radius instead of gsplat's blurred `radii`."""
+        if packed:
+            raise NotImplementedError("SyncFreeDefaultStrategy takes the statistics of packed=False rasterization")
+        depth_pass = info.get(self.depth_pass_key)
+        grad = info[self.key_for_gradient].absgrad if self.absgrad else info[self.key_for_gradient].grad  # [C, N, 2]
+        if not self.absgrad and depth_pass is not None and depth_pass.grad is not None:
+            grad = grad - depth_pass.grad  # the colour pass's share (gradients of the two passes add up)
+        radii = info["radii"]  # [C, N]
+        if radii.dim() != 2:
+            raise ValueError(f"expected radii [C, N] (gsplat 1.4), got {tuple(radii.shape)}")
+        n = len(params["means"])
+        for key in ("grad2d", "count") + (("radii",) if self.refine_scale2d_stop_iter > 0 else ()):
+            if state[key] is None:
+                state[key] = torch.zeros(n, device=grad.device)
+        seen = radii > 0  # [C, N]
+        # gsplat's normalisation to [-1, 1] screen space, per axis
+        norm = torch.hypot(grad[..., 0] * (info["width"] / 2.0 * info["n_cameras"]),
+                           grad[..., 1] * (info["height"] / 2.0 * info["n_cameras"]))  # fmt: skip
+        state["grad2d"] += (norm * seen).sum(0)
+        state["count"] += seen.sum(0)
+        if self.refine_scale2d_stop_iter > 0:  # unseen Gaussians count as radius 0: no effect on the max
+            own = torch.where(seen, footprint_radius(info["conics"].detach(), self.eps2d), 0.0)
+            largest = own.amax(0).to(state["radii"].dtype) / float(max(info["width"], info["height"]))
+            torch.maximum(state["radii"], largest, out=state["radii"])
+
+
+# --- nerfstudio ---------------------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def offline_lpips():
+    """splatfacto 1.1.5's `populate_modules` builds torchmetrics' LPIPS (imported inside it from
+    `torchmetrics.image.lpip`), which downloads AlexNet at once; build the offline one in its place."""
+    from torchmetrics.image import lpip
+
+    original = lpip.LearnedPerceptualImagePatchSimilarity
+    lpip.LearnedPerceptualImagePatchSimilarity = OfflineLPIPS
+    try:
+        yield
+    finally:
+        lpip.LearnedPerceptualImagePatchSimilarity = original
+
+
+class SplatfactoBase(SplatfactoModel):
+    """splatfacto (nerfstudio 1.1.5) on any device, rendering through `render` (a subclass's), with
+    the pieces of splatfacto's internals that regsplatfacto replaces or calls."""
+
+    def populate_splatfacto(self, xyz: Tensor, rgb: Tensor | None) -> None:
+        """splatfacto 1.1.5's `populate_modules` with Gaussians seeded at `xyz [N, 3]`, coloured
+        `rgb [N, 3]` (uint8; None or empty: splatfacto's random colours), on any device.
+
+        Its colour branch builds the SH with `.cuda()`, and `random_init` would replace the seeds:
+        the seeds go in without colours and with `random_init` off, and the colours are set after
+        as that branch sets them (SH DC, or logits without SH). Its LPIPS is the offline one."""
+        self.seed_points = (xyz, torch.zeros(0, 3, dtype=torch.uint8))
+        random_init, self.config.random_init = self.config.random_init, False
+        with offline_lpips():
+            super().populate_modules()
+        self.config.random_init = random_init
+        if rgb is not None and len(rgb):
+            rgb = rgb.float() / 255.0
+            dc = RGB2SH(rgb) if self.config.sh_degree > 0 else torch.logit(rgb, eps=1e-10)
+            self.gauss_params["features_dc"].data.copy_(dc)
+
+    def k_nearest_sklearn(self, x: torch.Tensor, k: int):
+        """splatfacto's initial-scale neighbours (`populate_modules` calls this with k = 3), by
+        scipy's KD-tree (exact, like scikit-learn's, faster here, and scikit-learn is not a
+        nerfstudio dependency): distances and indices `[N, k]`, the point itself left out."""
+        pts = x.detach().cpu().numpy()
+        dist, idx = cKDTree(pts).query(pts, k=k + 1)
+        return dist[:, 1:].astype(np.float32), idx[:, 1:].astype(np.float32)
+
+    def downscale_factor(self) -> int:
+        """splatfacto's private `_get_downscale_factor`: the power of two that this training step's
+        resolution schedule divides the images by (1 in eval)."""
+        return self._get_downscale_factor()
+
+    def render(
+        self, crop: Tensor | slice, colors: Tensor, sh_degree: int | None, viewmat: Tensor, K: Tensor, width: int,
+        height: int, with_depth: bool,
+    ) -> tuple[Tensor, Tensor, Tensor | None]:
+        """The Gaussians `crop` selects, with `colors` (SH coefficients of `sh_degree`, or RGB when
+        None), rendered for one camera (`viewmat [1, 4, 4]` world-to-camera OpenCV, `K [1, 3, 3]`):
+        `(rgb [1, H, W, 3], alpha [1, H, W, 1], depth [1, H, W, 1] or None)` before the background.
+        Where splatfacto calls gsplat and then the strategy's `step_pre_backward` in training."""
+        raise NotImplementedError
+
+    def get_outputs(self, camera: Cameras) -> dict[str, torch.Tensor | list]:
+        """splatfacto 1.1.5's `get_outputs`, with `render` instead of gsplat's CUDA rasterizer, no
+        `.cuda()` calls, and the image size from the host when the datamanager gives it (camera
+        metadata `image_size_hw`), not read back from the GPU."""
+        if not isinstance(camera, Cameras):
+            return {}
+        if self.training:
+            assert camera.shape[0] == 1, "Only one camera at a time"
+            c2w_gl = self.camera_optimizer.apply_to_camera(camera)
+        else:
+            c2w_gl = camera.camera_to_worlds
+        if self.crop_box is not None and not self.training:
+            crop = self.crop_box.within(self.means).squeeze()
+            if crop.sum() == 0:
+                width, height = int(camera.width.item()), int(camera.height.item())
+                return self.get_empty_outputs(width, height, self.background_color)
+        else:
+            crop = slice(None)
+        colors = torch.cat((self.features_dc[crop][:, None, :], self.features_rest[crop]), dim=1)
+        if self.config.sh_degree > 0:
+            sh_degree = min(self.step // self.config.sh_degree_interval, self.config.sh_degree)
+        else:
+            colors, sh_degree = torch.sigmoid(colors).squeeze(1), None
+
+        scale = self.downscale_factor()
+        camera.rescale_output_resolution(1 / scale)
+        viewmat = w2c_cv_from_c2w_gl(c2w_gl)
+        K = camera.get_intrinsics_matrices().to(self.device)
+        size_hw = (camera.metadata or {}).get("image_size_hw")  # host ints from the datamanager: no sync
+        if size_hw is not None:  # as rescale_output_resolution rounds (down), for a power-of-two scale
+            H, W = size_hw[0] // scale, size_hw[1] // scale
+        else:
+            W, H = int(camera.width.item()), int(camera.height.item())
+        self.last_size = (H, W)
+        camera.rescale_output_resolution(scale)
+        with_depth = self.config.output_depth_during_training or not self.training
+        rgb, alpha, depth = self.render(crop, colors, sh_degree, viewmat, K, W, H, with_depth)
+        background = self._get_background_color()
+        rgb = torch.clamp(rgb + (1 - alpha) * background, 0.0, 1.0)
+        if self.config.use_bilateral_grid and self.training and camera.metadata and "cam_idx" in camera.metadata:
+            rgb = self._apply_bilateral_grid(rgb, camera.metadata["cam_idx"], H, W)
+        if depth is not None:
+            depth = torch.where(alpha > 0, depth, depth.detach().max()).squeeze(0)
+        if background.shape[0] == 3 and not self.training:
+            background = background.expand(H, W, 3)
+        return {"rgb": rgb.squeeze(0), "depth": depth, "accumulation": alpha.squeeze(0), "background": background}
+
+
+class PriorCachingDatamanager(FullImageDatamanager):
+    """`FullImageDatamanager` that moves a batch's `device_keys` to the model's device with its image."""
+
+    device_keys: tuple[str, ...] = ()
+
+    def _load_images(self, split, cache_images_device):
+        """nerfstudio 1.1.5's `FullImageDatamanager._load_images` (the cache `cached_train` and
+        `cached_eval` are made of), then `device_keys` moved to the model's device where the images
+        are cached there ("gpu" means that device): nerfstudio moves only the images, and copying
+        the rest at every step costs a transfer per step."""
+        data = super()._load_images(split, cache_images_device)
+        if cache_images_device == "gpu":
+            for d in data:
+                for key in self.device_keys:
+                    if key in d:
+                        d[key] = d[key].to(self.device)
+        return data
