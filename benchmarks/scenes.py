@@ -1,4 +1,5 @@
-"""Deterministic random Gaussian scenes for rasterizer benchmarks and parity checks."""
+"""Deterministic scenes for the GPU benchmarks and parity tests (tests/cuda): random Gaussians for the
+rasterizer, a plane with its LiDAR cloud and MVS priors for the geometric losses."""
 
 from __future__ import annotations
 
@@ -37,3 +38,55 @@ def random_scene(
     scene = dict(means=means, quats=quats, scales=scales, opacities=opacities, colors=coeffs,
                  viewmats=viewmat[None], Ks=K[None], width=width, height=height, sh_degree=sh_degree)  # fmt: skip
     return {k: (v.to(device) if torch.is_tensor(v) else v) for k, v in scene.items()}
+
+
+RASTER_CASES = [  # (gaussians, width, height, footprint std-dev range in px, rasterize_mode)
+    (5_000, 64, 48, (0.3, 1.2), "classic"),
+    (20_000, 128, 96, (0.3, 1.2), "classic"),
+    (100_000, 320, 240, (0.3, 1.2), "classic"),
+    (20_000, 128, 96, (0.5, 6.0), "classic"),
+    (20_000, 128, 96, (0.3, 1.2), "antialiased"),
+]
+"""The scenes on which the torch rasterizer is compared with gsplat's CUDA kernels (tests/cuda) and timed
+against them (benchmarks/raster_gpu_parity.py)."""
+RASTER_INPUTS = ("means", "quats", "scales", "opacities", "colors")
+"""The differentiable inputs of a `random_scene`."""
+
+
+def render_scene(scene: dict, params: dict, backend: str, mode: str, absgrad: bool = True, render_mode: str = "RGB+ED"):
+    """`regsplatfacto.raster.rasterization` of a `random_scene` with the inputs `params` (unpacked,
+    SH colours), `means2d`'s gradient retained: `(render, alpha, meta)`."""
+    from regsplatfacto.raster import rasterization
+
+    out, alpha, meta = rasterization(
+        params["means"], params["quats"], params["scales"], params["opacities"], params["colors"],
+        scene["viewmats"], scene["Ks"], scene["width"], scene["height"], sh_degree=scene["sh_degree"],
+        render_mode=render_mode, packed=False, absgrad=absgrad, rasterize_mode=mode, backend=backend,
+    )  # fmt: skip
+    meta["means2d"].retain_grad()
+    return out, alpha, meta
+
+
+def plane_view(width: int, height: int, factor: int, lidar_points: int, seed: int, device: str):
+    """Inputs of `regsplatfacto.losses.geometric_losses` for a camera (submap frame = camera frame)
+    facing the slanted plane z = 4 + 0.3 x: noisy rendered depth `[H, W, 1]`, a random coverage mask,
+    K, the identity w2c, MVS depth and normal priors at `factor` times the resolution (a fifth of the
+    depth invalid); and `lidar_points` LiDAR points on the plane inside the view (on the CPU)."""
+    g = torch.Generator().manual_seed(seed)
+    f = 0.8 * width
+    K = torch.tensor([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
+    v, u = torch.meshgrid(torch.arange(height) + 0.5, torch.arange(width) + 0.5, indexing="ij")
+    x = (u - K[0, 2]) / K[0, 0]
+    z = 4.0 / (1 - 0.3 * x)  # ray (x, y, 1) * z meets the plane
+    depth = (z + 0.05 * torch.randn(z.shape, generator=g))[..., None]
+    covered = (torch.rand(z.shape, generator=g) > 0.1)[..., None]
+    big = torch.nn.functional.interpolate(z[None, None], scale_factor=factor, mode="nearest")[0, 0]
+    depth_prior = torch.where(torch.rand(big.shape, generator=g) > 0.2, big, torch.zeros(())).unsqueeze(-1)
+    n = torch.nn.functional.normalize(torch.tensor([0.3, 0.0, -1.0]), dim=0)
+    normal_prior = n.expand(*big.shape, 3).clone()
+    xs = (torch.rand(lidar_points, generator=g) - 0.5) * 0.9 * width / f
+    ys = (torch.rand(lidar_points, generator=g) - 0.5) * 0.9 * height / f
+    zs = 4.0 / (1 - 0.3 * xs)
+    cloud = torch.stack([xs * zs, ys * zs, zs], -1)
+    inputs = (depth, covered, K, torch.eye(4), depth_prior, normal_prior)  # w2c: identity
+    return tuple(t.to(device) for t in inputs), cloud

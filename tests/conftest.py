@@ -1,11 +1,12 @@
-"""Test-session settings: CPU only, no torch.compile (nerfstudio's @torch_compile costs ~15 s per
-process on a CPU), deterministic seeds, the cores shared between pytest-xdist's workers, and the
-slowest files scheduled first."""
+"""Test-session settings: CPU only (unless RELOC_TEST_CUDA=1, for tests/cuda), no torch.compile
+(nerfstudio's @torch_compile costs ~15 s per process on a CPU), deterministic seeds, the cores shared
+between pytest-xdist's workers, and the slowest files scheduled first."""
 
 import os
 
 os.environ.setdefault("TORCH_COMPILE_DISABLE", "1")
-os.environ.setdefault("CUDA_VISIBLE_DEVICES", "")
+if os.environ.get("RELOC_TEST_CUDA") != "1":  # tests/cuda need the GPU: RELOC_TEST_CUDA=1 pytest tests/cuda
+    os.environ.setdefault("CUDA_VISIBLE_DEVICES", "")
 # Each xdist worker (and the commands it runs) gets its share of the cores: oversubscribed OpenMP
 # threads spin against each other. Set before torch is imported.
 THREADS = max(1, (os.cpu_count() or 1) // int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")))
