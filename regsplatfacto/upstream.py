@@ -13,6 +13,10 @@ privates only through this module.
 - nerfstudio: `SplatfactoBase` (splatfacto's `populate_modules` seeding, `get_outputs`,
   `k_nearest_sklearn`, `_get_downscale_factor`, `_get_background_color`, `_apply_bilateral_grid`),
   `offline_lpips` and `PriorCachingDatamanager` (`FullImageDatamanager._load_images`).
+
+Not here: `MetricSubmap._generate_dataparser_outputs` (regsplatfacto/data/dataparser.py) implements the
+abstract method that nerfstudio's `DataParser` asks every dataparser to implement, its documented
+extension point despite the underscore.
 """
 
 from __future__ import annotations
@@ -39,8 +43,8 @@ def check_versions() -> None:
         want = ", ".join(f"{n} {v}" for n, v in SUPPORTED.items())
         have = ", ".join(f"{n} {v}" for n, v in installed.items())
         pins = " ".join(f"{n}=={v}" for n, v in SUPPORTED.items())
-        raise ImportError(f"regsplatfacto/upstream.py overrides private internals of {want} only; installed: {have}. "
-                          f"Fix: pip install {pins}")  # fmt: skip
+        message = f"regsplatfacto/upstream.py overrides private internals of {want} only; installed: {have}."
+        raise ImportError(f"{message} Fix: pip install {pins}")
 
 
 check_versions()  # before importing them: another release may fail to import, or import and misbehave
