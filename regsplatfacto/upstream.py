@@ -233,7 +233,8 @@ class SplatfactoBase(SplatfactoModel):
     def get_outputs(self, camera: Cameras) -> dict[str, torch.Tensor | list]:
         """splatfacto 1.1.5's `get_outputs`, with `render` instead of gsplat's CUDA rasterizer, no
         `.cuda()` calls, and the image size from the host when the datamanager gives it (camera
-        metadata `image_size_hw`), not read back from the GPU."""
+        metadata `image_size_hw`), not read back from the GPU. Its background and bilateral grid
+        are splatfacto's own (its private `_get_background_color` and `_apply_bilateral_grid`)."""
         if not isinstance(camera, Cameras):
             return {}
         if self.training:
