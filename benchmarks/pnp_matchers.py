@@ -53,7 +53,7 @@ def evaluate(world: Path, name: str, device: str = "cpu") -> dict:
             gt = refs[i].c2w_cv
             t_err.append(float(np.linalg.norm(res.c2w_cv[:3, 3] - gt[:3, 3])) if res.ok else float("inf"))
             r_err.append(float(rotation_angle_deg(res.c2w_cv[:3, :3], gt[:3, :3])) if res.ok else 180.0)
-            inliers.append(res.num_inliers)
+            inliers.append(res.diagnostics["inliers"])
     t, r = np.array(t_err), np.array(r_err)
     return {"matcher": name, "n": len(t), "ok": float(np.mean(np.isfinite(t))), "median_t_m": float(np.median(t)),
             "median_r_deg": float(np.median(r)), "recall_2m_10deg": float(np.mean((t < 2) & (r < 10))),

@@ -71,8 +71,11 @@ def test_solve_pnp_exact_correspondences_with_30_percent_outliers(solver):
     assert res.ok, res.failure
     assert np.linalg.norm(res.c2w_cv[:3, 3] - c2w[:3, 3]) < 1e-3
     assert rotation_angle_deg(res.c2w_cv[:3, :3], c2w[:3, :3]) < 1e-3
-    assert res.num_correspondences == len(pix)
-    assert res.inliers[n_out:].all()  # every true match is an inlier
+    assert res.diagnostics["correspondences"] == len(pix)
+    assert res.diagnostics["inlier_mask"][n_out:].all()  # every true match is an inlier
+    # confidence: the inlier share, at least the true matches' share
+    assert res.confidence == res.diagnostics["inliers"] / len(pix) >= (len(pix) - n_out) / len(pix)
+    assert not res.verified
 
 
 def test_refine_pnp_from_a_perturbed_start():
@@ -94,11 +97,13 @@ def test_refine_pnp_from_a_perturbed_start():
     assert np.linalg.norm(res.c2w_cv[:3, 3] - c2w[:3, 3]) < 0.02
     assert rotation_angle_deg(res.c2w_cv[:3, :3], c2w[:3, :3]) < 0.1
     truth = reprojection_errors(pts, pix, K, c2w) < 1.5
-    assert (res.inliers == truth).mean() > 0.98 and res.num_inliers == int(res.inliers.sum())
+    mask = res.diagnostics["inlier_mask"]
+    assert (mask == truth).mean() > 0.98 and res.diagnostics["inliers"] == int(mask.sum())
     # a start looking the other way sees no point in front of it
     away = rigid(yaw_pitch_roll_matrix(np.pi, 0.0, 0.0) @ c2w[:3, :3], c2w[:3, 3])
     bad = refine_pnp(pts, pix, K, away, reprojection_px=1.5)
-    assert not bad.ok and "too few inliers around the start" in bad.failure
+    assert not bad.ok and bad.c2w_cv is None and bad.confidence == 0.0
+    assert "too few inliers around the start" in bad.failure
     assert np.isinf(reprojection_errors(pts, pix, K, away)).mean() > 0.9
 
 
@@ -117,8 +122,8 @@ def test_pnp_recovers_keyframe_pose_from_neighbours(small_world, submap, matcher
     config = PnPConfig(matcher=matcher, matcher_kwargs=kwargs)
     res = estimate_pose_pnp(query.image, query.K, [_reference(kfs[m - 1]), _reference(kfs[m + 1])], config)
     assert res.ok, res.failure
-    assert len(res.matches_per_reference) == 2 and min(res.correspondences_per_reference) > 0
-    assert res.num_inliers >= 30
+    assert len(res.diagnostics["matches_per_reference"]) == 2 and min(res.diagnostics["correspondences_per_reference"]) > 0
+    assert res.diagnostics["inliers"] >= 30
     # Bounds: 0.3 m (the keyframes are metres apart) and 2 degrees.
     assert np.linalg.norm(res.c2w_cv[:3, 3] - query.c2w_cv[:3, 3]) < 0.3
     assert rotation_angle_deg(res.c2w_cv[:3, :3], query.c2w_cv[:3, :3]) < 2.0
@@ -128,7 +133,7 @@ def test_too_few_matches_is_a_failure_result_not_an_error():
     blank = np.zeros((H, W, 3), np.uint8)  # no texture, no keypoints
     res = estimate_pose_pnp(blank, K, [Reference(blank, K, np.eye(4), np.ones((H, W)))])
     assert not res.ok and res.c2w_cv is None and "too few" in res.failure
-    assert res.num_correspondences == 0 and res.matches_per_reference == [0]
+    assert res.diagnostics["correspondences"] == 0 and res.diagnostics["matches_per_reference"] == [0]
     res = solve_pnp(np.zeros((3, 3)), np.zeros((3, 2)), K)
     assert not res.ok and "too few 2D-3D correspondences" in res.failure
 

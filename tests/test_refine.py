@@ -32,10 +32,13 @@ def test_refine_lands_on_the_true_pose(scene):
     assert t0 > 0.4 and r0 > 2.0
     res = refine_pose(query, K, start, render, SiftMatcher(), RefineConfig(rounds=3))
     t, r = _errors(res.c2w_cv, gt)
-    assert res.refined and res.num_inliers >= 50, res.rounds
-    assert t < 0.05 and r < 0.2, (t, r, res.rounds)
-    assert res.rounds[0]["shift_m"] > 0.3  # the first round makes the big move
-    assert 0.0 < res.inlier_share <= 1.0
+    rounds = res.diagnostics["rounds"]
+    assert res.verified and res.diagnostics["inliers"] >= 50, rounds
+    assert t < 0.05 and r < 0.2, (t, r, rounds)
+    assert rounds[0]["shift_m"] > 0.3  # the first round makes the big move
+    # verified: 1 + the inlier share, above any unverified confidence
+    share = res.diagnostics["inliers"] / res.diagnostics["correspondences"]
+    assert 0.0 < share <= 1.0 and res.confidence == 1.0 + share
 
 
 def test_refine_keeps_an_unverifiable_start(scene):
@@ -43,5 +46,5 @@ def test_refine_keeps_an_unverifiable_start(scene):
     query, _ = render(gt, K, w, h, seed=1)
     start = gt @ rigid(np.diag([-1.0, 1.0, -1.0]), np.zeros(3))  # half a turn about the camera's y axis
     res = refine_pose(query, K, start, render, SiftMatcher())
-    assert not res.refined and np.array_equal(res.c2w_cv, start)
-    assert len(res.rounds) == 1 and res.rounds[0]["failure"]
+    assert res.ok and not res.verified and np.array_equal(res.c2w_cv, start) and res.confidence == 0.0
+    assert len(res.diagnostics["rounds"]) == 1 and res.diagnostics["rounds"][0]["failure"]

@@ -10,7 +10,6 @@ timestamp of each (submap, variant) is used.
 
 from __future__ import annotations
 
-import functools
 import json
 import time
 from collections import OrderedDict
@@ -26,17 +25,15 @@ from rich.progress import Progress
 from splatmap.camera import c2w_cv_from_gl, c2w_gl_from_cv
 from reloc.eval.pose_recall import pose_errors
 from splatmap.mapdata import Query, SubmapEntry, load_map, load_queries
-from reloc.pose.backbone import make_backbone
-from reloc.pose.features import CachingMatcher, make_matcher
-from reloc.pose.pnp import PnPConfig, Reference, estimate_pose_pnp
-from reloc.pose.refine import RefineConfig, refine_pose
-from reloc.pose.scene import GaussianScene
-from reloc.pose.sixdgs import SixDGSConfig, estimate_pose
-from reloc.pose.sixdgs_train import TrainConfig, load_sixdgs, sixdgs_path, train_sixdgs, views_from_submap
+from reloc.pose.estimator import Candidate, PoseEstimator, PoseResult, QueryImage
+from reloc.pose.estimators import ESTIMATORS, EstimatorContext, make_estimator
+from reloc.pose.pnp import PnPConfig, Reference
+from reloc.pose.refine import RefineConfig
+from reloc.pose.sixdgs import SixDGSConfig
+from reloc.pose.sixdgs_train import TrainConfig
 
-METHODS = ("6dgs-improved", "6dgs-paper", "pnp", "6dgs-improved-refined", "pnp-refined")
-"""`6dgs-<mode>`: 6DGS; `pnp`: the paper's baseline against the candidate's retrieved keyframes;
-`<method>-refined`: then render-and-compare PnP from that method's pose (reloc.pose.refine)."""
+METHODS = tuple(ESTIMATORS)
+"""The registered methods (`reloc.pose.estimators.ESTIMATORS`)."""
 DEFAULT_METHODS = METHODS[:3]
 """The paper's comparison. The refined methods are opt-in: on the CPU demo's maps (160x120, ~20 dB)
 few renders match their query (docs/benchmarks.md, "Render-and-compare refinement")."""
@@ -80,7 +77,8 @@ REFERENCES_KEPT = 16
 
 
 class TrainedSubmap:
-    """One trained (submap, variant): the pipeline, its keyframe cameras and the 6DGS module, loaded once."""
+    """One trained (submap, variant): the pipeline and its keyframe cameras, loaded once, and what
+    the estimators prepared for it (a `reloc.pose.estimator.TrainedSubmap`)."""
 
     def __init__(self, run: Path, entry: SubmapEntry, cfg: EvalConfig):
         from reloc.checkpoints import load_pipeline
@@ -88,25 +86,9 @@ class TrainedSubmap:
         self.run, self.entry, self.cfg = run, entry, cfg
         _, self.pipeline, self.step = load_pipeline(run)
         self.pipeline.to(cfg.device)
-        self._sixdgs = None
+        self.prepared: dict = {}
+        """The estimators' state for this submap (`reloc.pose.estimator.prepared`)."""
         self._references: OrderedDict[str, Reference] = OrderedDict()
-
-    def sixdgs(self):
-        if self._sixdgs is None:
-            path = sixdgs_path(self.run, self.cfg.sixdgs.backbone)
-            if not path.is_file() and not self.cfg.train_missing:
-                raise FileNotFoundError(f"{path}: no 6DGS module for {self.run}; run `reloc-6dgs --run {self.run}` "
-                                        "or pass --train-missing")  # fmt: skip
-            if path.is_file():
-                model = load_sixdgs(path, self.cfg.device)
-            else:
-                scene = GaussianScene.from_model(self.pipeline.model)
-                views = views_from_submap(self.entry.path)
-                backbone = make_backbone(self.cfg.sixdgs.backbone, self.cfg.sixdgs.short_side, device=self.cfg.device)
-                model = train_sixdgs(scene, views, backbone, path, self.cfg.sixdgs, self.cfg.sixdgs_train,
-                                     self.cfg.device, source={"run_config": str(self.run), "checkpoint_step": self.step})  # fmt: skip
-            self._sixdgs = (model, make_backbone(model.cfg.backbone, model.cfg.short_side, device=self.cfg.device))
-        return self._sixdgs
 
     @torch.no_grad()
     def _render(self, cam) -> tuple[np.ndarray, np.ndarray]:
@@ -193,17 +175,16 @@ def evaluate(map_root: Path, retrieval: Path, run_folders: list[Path], out: Path
     """Run (or resume) the evaluation; returns every record of `out/results.jsonl`. `submaps`: the
     loaded runs to use (and share with `render_panels`), by default loaded from `run_folders`."""
     out.mkdir(parents=True, exist_ok=True)
+    context = EstimatorContext(cfg)
+    estimators = {m: make_estimator(m, context) for m in cfg.methods}
     config = json.loads(json.dumps(asdict(cfg), default=str))
-    if not any(m.endswith("-refined") for m in cfg.methods):
+    if not any("refine" in e.config_fields for e in estimators.values()):
         del config["refine"]  # unused, so it neither splits evaluations nor refuses ones from before it existed
     settings = {"map": str(Path(map_root).resolve()), "retrieval": str(Path(retrieval).resolve()), "config": config}
     settings_path = out / "eval_config.json"
     if settings_path.is_file() and json.loads(settings_path.read_text()) != settings:
         raise ValueError(f"{out}: holds an evaluation with other settings ({settings_path}); use another --out")
     settings_path.write_text(json.dumps(settings, indent=1))
-    unknown = set(cfg.methods) - set(METHODS)
-    if unknown:
-        raise ValueError(f"unknown methods {sorted(unknown)}; choose from {METHODS}")
 
     submaps = submaps or TrainedSubmaps(map_root, run_folders, cfg)
     queries = {q.name: q for q in load_queries(map_root, queries_file, list(submaps.entries.values()))}
@@ -214,17 +195,16 @@ def evaluate(map_root: Path, retrieval: Path, run_folders: list[Path], out: Path
         raise ValueError(f"{retrieval}: has no candidates for queries {missing[:5]}; rerun reloc-retrieve on them")
     variants = variants or submaps.variants
     results_path = out / "results.jsonl"
-    # Candidates per (variant, method, query), done or made now: a refined method starts from its base's.
+    # Candidates per (variant, method, query), done or made now: a method with a prior method (a
+    # refined one) starts from that method's.
     done = {(r["variant"], r["method"], r["query"]): r["candidates"] for r in _records(results_path)}
     todo = [(v, m, q) for v in variants for m in cfg.methods for q in queries if (v, m, q) not in done]
-    # Built once, if used; the keyframes' features are extracted once, not once per query.
-    matcher = functools.cache(lambda: CachingMatcher(make_matcher(cfg.pnp.matcher, **cfg.pnp.matcher_kwargs)))
     with open(results_path, "a") as sink, Progress() as bar:
         task = bar.add_task("relocalizing", total=len(todo))
         for variant, method, qname in todo:
-            q = queries[qname]
-            coarse = done.get((variant, method.removesuffix("-refined"), qname)) if method.endswith("-refined") else None
-            candidates = _localize(q, by_query[qname], variant, method, submaps, matcher, cfg, coarse)
+            q, estimator = queries[qname], estimators[method]
+            priors = done.get((variant, estimator.prior_method, qname)) if estimator.prior_method else None
+            candidates = _localize(q, by_query[qname], variant, estimator, submaps, cfg, priors)
             done[(variant, method, qname)] = candidates
             record = {"variant": variant, "method": method, "query": qname, "revisit": q.revisit,
                       "relevant_submaps": list(q.relevant_submaps), "candidates": candidates}  # fmt: skip
@@ -234,15 +214,22 @@ def evaluate(map_root: Path, retrieval: Path, run_folders: list[Path], out: Path
     return list(_records(results_path))
 
 
-def _localize(q: Query, retrieved: dict, variant: str, method: str, submaps: TrainedSubmaps, matcher,
-              cfg: EvalConfig, coarse: Optional[list[dict]] = None) -> list[dict]:  # fmt: skip
-    """One record's candidates. `coarse`: for a `-refined` method, its base method's candidates of
-    this query when this evaluation has them; their estimates are refined instead of made again."""
-    image = np.asarray(Image.open(q.image_path).convert("RGB"))
-    K = q.intrinsics.K()
+def _prior(row: dict) -> PoseResult:
+    """A recorded candidate as the result it recorded."""
+    timings = {"total": row["ms"]}
+    if row["ok"]:
+        return PoseResult(np.asarray(row["c2w_cv"], np.float64), row["confidence"], timings=timings)
+    return PoseResult(None, row["confidence"], failure=row["failure"], timings=timings)
+
+
+def _localize(q: Query, retrieved: dict, variant: str, estimator: PoseEstimator, submaps: TrainedSubmaps,
+              cfg: EvalConfig, priors: Optional[list[dict]] = None) -> list[dict]:  # fmt: skip
+    """One record's candidates. `priors`: the candidates of this query by `estimator.prior_method`
+    when this evaluation has them; their results are the estimator's `prior` instead of being made
+    again, and their time counts in the record's."""
+    query = QueryImage(q.name, np.asarray(Image.open(q.image_path).convert("RGB")), q.intrinsics.K())
     gt = c2w_cv_from_gl(q.c2w_gl_world)
-    base = method.removesuffix("-refined")
-    known = {row["submap"]: row for row in coarse or [] if row["ms"] is not None}
+    known = {row["submap"]: row for row in priors or [] if row["ms"] is not None}
     rows = []
     for cand in retrieved["candidates"][: cfg.top_k]:
         row = {"rank": cand["rank"], "submap": cand["submap"], "relevant": cand["submap"] in q.relevant_submaps,
@@ -253,36 +240,20 @@ def _localize(q: Query, retrieved: dict, variant: str, method: str, submaps: Tra
             row["failure"] = f"no {variant} run of {cand['submap']}"
             rows.append(row)
             continue
+        frames = tuple(f["frame"] for f in retrieved["top_frames"] if f["submap"] == cand["submap"])
+        candidate = Candidate(sm, frames, cand["best_frame"])
+        prior = _prior(known[cand["submap"]]) if cand["submap"] in known else None
         start = time.perf_counter()
-        if cand["submap"] in known:
-            prior = known[cand["submap"]]
-            ok, conf, failure, spent_ms = prior["ok"], prior["confidence"], prior["failure"], prior["ms"]
-            c2w = np.asarray(prior["c2w_cv"], np.float64) if ok else None
+        result = estimator.estimate(query, candidate, prior)
+        # A method's time includes its prior's (a refined method's, its base's).
+        row["ms"] = (prior.timings["total"] if prior else 0.0) + 1e3 * (time.perf_counter() - start)
+        if "rounds" in result.diagnostics:
+            row["refine"] = result.diagnostics["rounds"]
+        if result.ok:
+            t, r = pose_errors(result.c2w_cv, sm.entry.T_world_submap, gt)
+            row.update(ok=True, t_err_m=t, r_err_deg=r, confidence=float(result.confidence),
+                       c2w_cv=np.asarray(result.c2w_cv).tolist())
         else:
-            ok, c2w, conf, failure = _estimate(image, K, base, cand, retrieved, sm, matcher, cfg)
-            spent_ms = 0.0
-        if ok and base != method:
-            ref = refine_pose(image, K, c2w, sm.render, matcher(), cfg.refine, cfg.pnp)
-            # A pose its render verified outranks every unverified one (the methods' confidences are <= 1).
-            c2w, conf, row["refine"] = ref.c2w_cv, (1.0 + ref.inlier_share if ref.refined else conf), ref.rounds
-        row["ms"] = spent_ms + 1e3 * (time.perf_counter() - start)  # a refined method's time includes its base's
-        if ok:
-            t, r = pose_errors(c2w, sm.entry.T_world_submap, gt)
-            row.update(ok=True, t_err_m=t, r_err_deg=r, confidence=float(conf), c2w_cv=np.asarray(c2w).tolist())
-        else:
-            row["failure"] = failure
+            row["failure"] = result.failure
         rows.append(row)
     return rows
-
-
-def _estimate(image: np.ndarray, K: np.ndarray, method: str, cand: dict, retrieved: dict, sm: TrainedSubmap,
-              matcher, cfg: EvalConfig) -> tuple[bool, Optional[np.ndarray], float, str]:  # fmt: skip
-    """`(ok, c2w_cv [4, 4] in the candidate submap's frame, confidence, failure)` of one base method."""
-    if method.startswith("6dgs"):
-        model, backbone = sm.sixdgs()
-        est = estimate_pose(model, backbone(image[None]), torch.tensor(K, device=cfg.device), method.split("-")[1])
-        return est.ok, est.c2w_cv, est.confidence, est.failure
-    frames = [f["frame"] for f in retrieved["top_frames"] if f["submap"] == cand["submap"]][: cfg.pnp_references]
-    res = estimate_pose_pnp(image, K, [sm.reference(f) for f in frames or [cand["best_frame"]]], cfg.pnp, matcher())
-    conf = res.num_inliers / max(1, res.num_correspondences) if res.ok else 0.0
-    return res.ok, res.c2w_cv, conf, res.failure or ""

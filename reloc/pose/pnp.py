@@ -18,6 +18,7 @@ import numpy as np
 
 from splatmap.camera import invert_rigid, rigid
 
+from .estimator import PoseResult
 from .features import Matcher, make_matcher
 
 
@@ -47,25 +48,6 @@ class PnPConfig:
     min_inliers: int = 12  # below this, the pose is not trusted
 
 
-@dataclass(frozen=True)
-class PnPResult:
-    """`c2w_cv [4, 4]` query camera-to-submap (None on failure, with `failure` saying why);
-    `inliers [M]` bool over the pooled correspondences; `matches_per_reference`: descriptor matches
-    per reference; `correspondences_per_reference`: those with valid depth."""
-
-    c2w_cv: Optional[np.ndarray]
-    num_inliers: int
-    num_correspondences: int
-    matches_per_reference: list[int]
-    correspondences_per_reference: list[int]
-    inliers: np.ndarray
-    failure: Optional[str] = None
-
-    @property
-    def ok(self) -> bool:
-        return self.c2w_cv is not None
-
-
 def lift_keypoints(pixels: np.ndarray, depth: np.ndarray, K: np.ndarray, c2w_cv: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """`(points [N, 3] submap frame, valid [N] bool)` for pixels `[N, 2]` (centres at +0.5) of a
@@ -86,20 +68,31 @@ def lift_keypoints(pixels: np.ndarray, depth: np.ndarray, K: np.ndarray, c2w_cv:
 
 
 SOLVER_FLAGS = {"epnp": cv2.SOLVEPNP_EPNP, "ap3p": cv2.SOLVEPNP_AP3P}
-def _failure(reason: str, n: int, matches: list[int], corr: list[int]) -> PnPResult:
-    return PnPResult(None, 0, n, matches, corr, np.zeros(n, bool), reason)
+
+
+def _result(c2w_cv: Optional[np.ndarray], inliers: np.ndarray, matches: Sequence[int] = (),
+            correspondences: Sequence[int] = (), failure: str = "") -> PoseResult:
+    """A PnP `PoseResult`: confidence = the inlier share of the correspondences. Diagnostics:
+    `inliers`, `correspondences` (counts), `inlier_mask [N]` bool over the pooled correspondences,
+    `matches_per_reference` (descriptor matches), `correspondences_per_reference` (those with depth)."""
+    n, k = len(inliers), int(inliers.sum())
+    diagnostics = {"inliers": k, "correspondences": n, "inlier_mask": inliers,
+                   "matches_per_reference": list(matches), "correspondences_per_reference": list(correspondences)}
+    confidence = k / max(1, n) if c2w_cv is not None else 0.0
+    return PoseResult(c2w_cv, confidence, failure=failure, diagnostics=diagnostics)
 
 
 def solve_pnp(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, config: PnPConfig = PnPConfig(),
               matches_per_reference: Sequence[int] = (), correspondences_per_reference: Sequence[int] = (),
-              ) -> PnPResult:  # fmt: skip
+              ) -> PoseResult:  # fmt: skip
     """RANSAC PnP + Levenberg-Marquardt refinement on the inliers, from submap points `[N, 3]` and
-    their query pixels `[N, 2]` (centres at +0.5, like `K [3, 3]`). Never raises on too little or
-    degenerate data: returns a result with `c2w_cv None` and a `failure` reason instead."""
+    their query pixels `[N, 2]` (centres at +0.5, like `K [3, 3]`); diagnostics as `_result`. Never
+    raises on too little or degenerate data: returns a result with `c2w_cv None` and a `failure`."""
     n = len(points)
-    matches, corr = list(matches_per_reference), list(correspondences_per_reference)
+    matches, corr = matches_per_reference, correspondences_per_reference
+    none = np.zeros(n, bool)
     if n < max(config.min_correspondences, 4):
-        return _failure(f"too few 2D-3D correspondences ({n} < {config.min_correspondences})", n, matches, corr)
+        return _result(None, none, matches, corr, f"too few 2D-3D correspondences ({n} < {config.min_correspondences})")
     obj = np.ascontiguousarray(points, np.float64)
     img = np.ascontiguousarray(pixels, np.float64)
     Kd = np.asarray(K, np.float64)
@@ -108,18 +101,17 @@ def solve_pnp(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, config: PnP
                                                  reprojectionError=config.reprojection_px,
                                                  confidence=config.confidence, flags=SOLVER_FLAGS[config.solver])  # fmt: skip
     except cv2.error as e:
-        return _failure(f"solvePnPRansac failed: {e.msg}", n, matches, corr)
+        return _result(None, none, matches, corr, f"solvePnPRansac failed: {e.msg}")
     if not ok or idx is None:
-        return _failure("RANSAC found no pose", n, matches, corr)
+        return _result(None, none, matches, corr, "RANSAC found no pose")
     inliers = np.zeros(n, bool)
     inliers[idx.ravel()] = True
     if inliers.sum() < config.min_inliers:
-        return PnPResult(None, int(inliers.sum()), n, matches, corr, inliers,
-                         f"too few RANSAC inliers ({int(inliers.sum())} < {config.min_inliers})")  # fmt: skip
+        return _result(None, inliers, matches, corr, f"too few RANSAC inliers ({int(inliers.sum())} < {config.min_inliers})")
     rvec, tvec = cv2.solvePnPRefineLM(obj[inliers], img[inliers], Kd, None, rvec, tvec)
     # OpenCV returns world(submap)-to-camera: x_cam = R x_world + t; invert to camera-to-submap.
     w2c = rigid(cv2.Rodrigues(rvec)[0], tvec.ravel())
-    return PnPResult(invert_rigid(w2c), int(inliers.sum()), n, matches, corr, inliers)
+    return _result(invert_rigid(w2c), inliers, matches, corr)
 
 
 def reprojection_errors(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, c2w_cv: np.ndarray) -> np.ndarray:
@@ -135,14 +127,15 @@ def reprojection_errors(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, c
 
 
 def refine_pnp(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, c2w_init: np.ndarray, reprojection_px: float,
-               min_inliers: int = 12, widen: Sequence[float] = (4.0, 2.0), max_rounds: int = 2) -> PnPResult:  # fmt: skip
+               min_inliers: int = 12, widen: Sequence[float] = (4.0, 2.0), max_rounds: int = 2) -> PoseResult:  # fmt: skip
     """PnP started from a pose instead of RANSAC: Levenberg-Marquardt on the reprojection inliers.
 
     The inliers are taken at `widen[i] x reprojection_px` for each factor in `widen` (the start
     may be off by more than the final threshold), then at `reprojection_px` until they stop
     changing (at most `max_rounds` times); each set is refit by OpenCV's LM from the last pose.
     Where a good start is known (6DGS's line solution), this replaces RANSAC's hundreds of samples
-    with a few LM runs. Returns `c2w_cv None` with a `failure` when fewer than `min_inliers` remain.
+    with a few LM runs. Returns `c2w_cv None` with a `failure` when fewer than `min_inliers` remain;
+    diagnostics as `_result` (no per-reference counts).
     """
     obj = np.ascontiguousarray(points, np.float64)
     img = np.ascontiguousarray(pixels, np.float64)
@@ -153,9 +146,8 @@ def refine_pnp(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, c2w_init: 
     for i, factor in enumerate([*widen] + [1.0] * max_rounds):
         new = reprojection_errors(obj, img, Kd, c2w) < factor * reprojection_px
         if new.sum() < max(min_inliers, 4):
-            return PnPResult(None, int(new.sum()), n, [], [], new,
-                             f"too few inliers around the start ({int(new.sum())} < {max(min_inliers, 4)} "
-                             f"within {factor * reprojection_px:.3g} px)")  # fmt: skip
+            return _result(None, new, failure=f"too few inliers around the start ({int(new.sum())} < "
+                                              f"{max(min_inliers, 4)} within {factor * reprojection_px:.3g} px)")
         if i >= len(widen) and np.array_equal(new, inliers):
             break
         inliers = new
@@ -165,13 +157,12 @@ def refine_pnp(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, c2w_init: 
         c2w = invert_rigid(rigid(cv2.Rodrigues(rvec)[0], tvec.ravel()))
     inliers = reprojection_errors(obj, img, Kd, c2w) < reprojection_px
     if inliers.sum() < min_inliers:
-        return PnPResult(None, int(inliers.sum()), n, [], [], inliers,
-                         f"too few inliers after refinement ({int(inliers.sum())} < {min_inliers})")  # fmt: skip
-    return PnPResult(c2w, int(inliers.sum()), n, [], [], inliers)
+        return _result(None, inliers, failure=f"too few inliers after refinement ({int(inliers.sum())} < {min_inliers})")
+    return _result(c2w, inliers)
 
 
 def estimate_pose_pnp(query_image: np.ndarray, K_query: np.ndarray, references: Sequence[Reference],
-                      config: PnPConfig = PnPConfig(), matcher: Optional[Matcher] = None) -> PnPResult:
+                      config: PnPConfig = PnPConfig(), matcher: Optional[Matcher] = None) -> PoseResult:
     """Pose of the query camera (`c2w_cv [4, 4]`, camera-to-submap) from retrieved references
     (`Reference` or `(image, K, c2w_cv, depth)` tuples, all in one submap frame).
 

@@ -20,6 +20,7 @@ import numpy as np
 
 from splatmap.camera import rotation_angle_deg
 
+from .estimator import PoseResult
 from .features import Matcher
 from .pnp import PnPConfig, Reference, estimate_pose_pnp
 
@@ -42,29 +43,18 @@ class RefineConfig:
     """Stop once a verified round moves the pose less than both."""
 
 
-@dataclass(frozen=True)
-class RefineResult:
-    """`c2w_cv [4, 4]`: the pose of the last verified round, the start when none was verified
-    (`refined` False). `rounds`: per round run, its inliers, correspondences, how far it moved the
-    pose and, for a round that did not, why."""
-
-    c2w_cv: np.ndarray
-    refined: bool
-    num_inliers: int
-    num_correspondences: int
-    rounds: list[dict]
-
-    @property
-    def inlier_share(self) -> float:
-        return self.num_inliers / max(1, self.num_correspondences)
-
-
 def refine_pose(query_image: np.ndarray, K: np.ndarray, c2w_init: np.ndarray, render: Renderer, matcher: Matcher,
-                config: RefineConfig = RefineConfig(), pnp: PnPConfig = PnPConfig()) -> RefineResult:  # fmt: skip
+                config: RefineConfig = RefineConfig(), pnp: PnPConfig = PnPConfig()) -> PoseResult:  # fmt: skip
     """Refine `c2w_init [4, 4]` (camera-to-submap) of `query_image [H, W, 3]` with intrinsics
     `K [3, 3]` against the Gaussians that `render` draws, each round rendering at the query's own
     size and intrinsics, matching with `matcher` and solving with `pnp`'s RANSAC settings (the PnP
-    baseline's). Never raises on a failed round: the result keeps the last verified pose."""
+    baseline's). Never raises on a failed round.
+
+    The result's pose is the last verified round's (`verified`; confidence 1 + that round's inlier
+    share, above every unverified estimate's, which is at most 1), else the start (confidence 0:
+    the start's own evidence is the caller's). Diagnostics: the verifying round's `inliers` and
+    `correspondences` (0 when none), `rounds`: per round run, its inliers, correspondences, how far
+    it moved the pose and, for a round that did not, why."""
     h, w = query_image.shape[:2]
     K = np.asarray(K, np.float64)
     start = c2w = np.asarray(c2w_init, np.float64)
@@ -73,19 +63,21 @@ def refine_pose(query_image: np.ndarray, K: np.ndarray, c2w_init: np.ndarray, re
     for _ in range(config.rounds):
         rgb, depth = render(c2w, K, w, h)
         res = estimate_pose_pnp(query_image, K, [Reference(rgb, K, c2w, depth)], pnp, matcher)
-        row = {"inliers": res.num_inliers, "correspondences": res.num_correspondences, "shift_m": None,
-               "rotation_deg": None, "verified": False, "failure": res.failure or ""}  # fmt: skip
+        row = {"inliers": res.diagnostics["inliers"], "correspondences": res.diagnostics["correspondences"],
+               "shift_m": None, "rotation_deg": None, "verified": False, "failure": res.failure}  # fmt: skip
         rounds.append(row)
         if not res.ok:
             break
         row["shift_m"] = float(np.linalg.norm(res.c2w_cv[:3, 3] - c2w[:3, 3]))
         row["rotation_deg"] = float(rotation_angle_deg(res.c2w_cv[:3, :3], c2w[:3, :3]))
         c2w = res.c2w_cv
-        if res.num_inliers >= config.min_inliers:
+        if row["inliers"] >= config.min_inliers:
             row["verified"] = True
-            verified = (c2w, res.num_inliers, res.num_correspondences)
+            verified = (c2w, row["inliers"], row["correspondences"])
             if row["shift_m"] < config.converged_m and row["rotation_deg"] < config.converged_deg:
                 break
     if verified is None:
-        return RefineResult(start, False, 0, 0, rounds)
-    return RefineResult(*verified[:1], True, *verified[1:], rounds)
+        return PoseResult(start, diagnostics={"inliers": 0, "correspondences": 0, "rounds": rounds})
+    c2w, inliers, correspondences = verified
+    return PoseResult(c2w, 1.0 + inliers / max(1, correspondences), verified=True,
+                      diagnostics={"inliers": inliers, "correspondences": correspondences, "rounds": rounds})

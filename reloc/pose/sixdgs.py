@@ -36,6 +36,7 @@ import torch
 from torch import Tensor, nn
 
 from reloc.pose.backbone import PatchFeatures
+from reloc.pose.estimator import PoseResult
 from reloc.pose.pnp import refine_pnp
 from reloc.pose.rays import RayConfig, RaySet
 from reloc.pose.solvers import (
@@ -229,26 +230,16 @@ def soft_argmax_pixels(logits_col: Tensor, patches: PatchFeatures) -> Tensor:
     return p.flatten(1) @ patches.pixels  # [k, 2]
 
 
-@dataclass
-class PoseEstimate:
-    """6DGS's answer for one query against one submap."""
-
-    ok: bool
-    c2w_cv: np.ndarray  # [4, 4] camera-to-submap, OpenCV axes (NaN when not ok)
-    confidence: float  # improved: centre inlier fraction x rotation inlier fraction; paper: mean top-k score share
-    mode: str
-    failure: str = ""
-    details: dict = field(default_factory=dict)
-
-
-def _failure(mode: str, reason: str) -> PoseEstimate:
-    return PoseEstimate(False, np.full((4, 4), np.nan), 0.0, mode, reason)
+def _failure(mode: str, reason: str) -> PoseResult:
+    return PoseResult.failed(reason, mode=mode)
 
 
 @torch.no_grad()
 def estimate_pose(model: SixDGS, patches: PatchFeatures, K: Tensor, mode: Mode = "improved",
-                  generator: Optional[np.random.Generator] = None) -> PoseEstimate:  # fmt: skip
-    """The pose of the one image in `patches` in `model`'s submap.
+                  generator: Optional[np.random.Generator] = None) -> PoseResult:  # fmt: skip
+    """The pose of the one image in `patches` in `model`'s submap, with the confidence of the
+    module docstring (`paper`: the top rays' share of the score mass). Diagnostics: `mode`, the
+    solvers' inlier fractions and residuals, `solver` (`improved`: "pnp" or "lines").
 
     Args:
         patches: the query's `PatchFeatures` (B = 1) from the model's backbone.
@@ -271,7 +262,7 @@ def estimate_pose(model: SixDGS, patches: PatchFeatures, K: Tensor, mode: Mode =
     # torch ops or GPU launches.
     o, d, w = (x[top].double().cpu().numpy() for x in (rays.origins, rays.directions, scores))
     M = logits.shape[0]
-    details = {"top_score_share": float(w.sum() / M), "rays": int(len(scores)), "top_k": int(len(top))}
+    details = {"mode": mode, "top_score_share": float(w.sum() / M), "rays": int(len(scores)), "top_k": int(len(top))}
     try:
         if mode == "paper":
             centre = centre_from_lines(o, d, w)
@@ -307,12 +298,13 @@ def estimate_pose(model: SixDGS, patches: PatchFeatures, K: Tensor, mode: Mode =
             # pose is the start), kept when it agrees with the line centre.
             pnp = refine_pnp(means[: cfg.pnp_top_k], pix[: cfg.pnp_top_k], Kh, c2w_from_rotation_centre(R, centre),
                              reprojection_px=cfg.pnp_threshold_patches * patch_px, min_inliers=cfg.pnp_min_inliers)  # fmt: skip
-            frac = pnp.num_inliers / max(1, pnp.num_correspondences)
+            n_inliers, n_corr = pnp.diagnostics["inliers"], pnp.diagnostics["correspondences"]
+            frac = n_inliers / max(1, n_corr)
             shift = float(np.linalg.norm(pnp.c2w_cv[:3, 3] - centre)) if pnp.ok else float("inf")
-            details.update(pnp_inliers=pnp.num_inliers, pnp_correspondences=pnp.num_correspondences, pnp_shift_m=shift)
+            details.update(pnp_inliers=n_inliers, pnp_correspondences=n_corr, pnp_shift_m=shift)
             if pnp.ok and frac >= cfg.pnp_min_inlier_fraction and shift <= cfg.pnp_max_shift * float(model.scale):
                 details["solver"] = "pnp"
-                return PoseEstimate(True, pnp.c2w_cv, frac, mode, details=details)
+                return PoseResult(pnp.c2w_cv, frac, diagnostics=details)
             details.update(pnp_failure=pnp.failure or "inlier fraction or shift from the line centre out of bounds",
                            solver="lines")  # fmt: skip
     except (DegenerateLinesError, DegenerateRotationError) as err:
@@ -320,4 +312,4 @@ def estimate_pose(model: SixDGS, patches: PatchFeatures, K: Tensor, mode: Mode =
     c2w = c2w_from_rotation_centre(R, centre)
     if not np.all(np.isfinite(c2w)):
         return _failure(mode, "non-finite pose")
-    return PoseEstimate(True, c2w, float(confidence), mode, details=details)
+    return PoseResult(c2w, float(confidence), diagnostics=details)

@@ -1,0 +1,167 @@
+"""The registered relocalization methods (`ESTIMATORS`), each a `reloc.pose.estimator.PoseEstimator`
+over a library function: 6DGS in either mode (`reloc.pose.sixdgs`), the PnP baseline against the
+candidate's retrieved keyframes (`reloc.pose.pnp`), and render-and-compare refinement of another
+method's pose (`Refined`, `reloc.pose.refine`). A new method is a module with its estimator and
+one line in `ESTIMATORS`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+from typing import Callable, Optional, Protocol
+
+import torch
+
+from .backbone import make_backbone
+from .estimator import Candidate, PoseEstimator, PoseResult, QueryImage, TrainedSubmap, prepared
+from .features import CachingMatcher, Matcher, make_matcher
+from .pnp import PnPConfig, estimate_pose_pnp
+from .refine import RefineConfig, refine_pose
+from .scene import GaussianScene
+from .sixdgs import Mode, SixDGS, SixDGSConfig, estimate_pose
+from .sixdgs_train import TrainConfig, load_sixdgs, sixdgs_path, train_sixdgs, views_from_submap
+
+
+class EstimatorSettings(Protocol):
+    """The evaluation settings the methods read (`reloc.eval.localize.EvalConfig` has them)."""
+
+    sixdgs: SixDGSConfig
+    """6DGS settings used when a module is missing and `train_missing` is set; a module keeps its own."""
+    sixdgs_train: TrainConfig
+    train_missing: bool
+    """Train missing 6DGS modules (next to the run's checkpoints) instead of failing."""
+    pnp: PnPConfig
+    pnp_references: int
+    """PnP: the candidate submap's best-retrieved keyframes matched against the query."""
+    refine: RefineConfig
+    device: str
+
+
+class EstimatorContext:
+    """What the methods of one evaluation share: its settings and one matcher, built on first use,
+    that keeps the features of the keyframes it has seen (matched against many queries)."""
+
+    def __init__(self, settings: EstimatorSettings):
+        self.settings = settings
+        self._matcher: Optional[Matcher] = None
+
+    def matcher(self) -> Matcher:
+        if self._matcher is None:
+            self._matcher = CachingMatcher(make_matcher(self.settings.pnp.matcher, **self.settings.pnp.matcher_kwargs))
+        return self._matcher
+
+
+def _ms(start: float, end: float) -> float:
+    return 1e3 * (end - start)
+
+
+class SixDGSEstimator:
+    """6DGS (`reloc.pose.sixdgs.estimate_pose`) in `mode`, with the submap's module saved next to
+    its run's checkpoints (`reloc-6dgs`), or trained there on first use when `train_missing`."""
+
+    config_fields = frozenset({"sixdgs", "sixdgs_train", "train_missing", "device"})
+    prior_method = None
+
+    def __init__(self, ctx: EstimatorContext, mode: Mode):
+        self.settings, self.mode = ctx.settings, mode
+
+    def prepare(self, submap: TrainedSubmap) -> tuple[SixDGS, Callable]:
+        """`(module, its backbone)`, shared by both modes."""
+        return prepared(submap, ("6dgs", self.settings.sixdgs.backbone), lambda: self._load(submap))
+
+    def _load(self, submap: TrainedSubmap) -> tuple[SixDGS, Callable]:
+        s = self.settings
+        path = sixdgs_path(submap.run, s.sixdgs.backbone)
+        if path.is_file():
+            model = load_sixdgs(path, s.device)
+        elif s.train_missing:
+            scene = GaussianScene.from_model(submap.pipeline.model)
+            backbone = make_backbone(s.sixdgs.backbone, s.sixdgs.short_side, device=s.device)
+            model = train_sixdgs(scene, views_from_submap(submap.entry.path), backbone, path, s.sixdgs, s.sixdgs_train,
+                                 s.device, source={"run_config": str(submap.run), "checkpoint_step": submap.step})
+        else:
+            raise FileNotFoundError(f"{path}: no 6DGS module for {submap.run}; run `reloc-6dgs --run {submap.run}` "
+                                    "or pass --train-missing")
+        return model, make_backbone(model.cfg.backbone, model.cfg.short_side, device=s.device)
+
+    def estimate(self, query: QueryImage, candidate: Candidate, prior: Optional[PoseResult] = None) -> PoseResult:
+        model, backbone = self.prepare(candidate.submap)
+        t0 = time.perf_counter()
+        patches = backbone(query.image[None])
+        t1 = time.perf_counter()
+        result = estimate_pose(model, patches, torch.tensor(query.K, device=self.settings.device), self.mode)
+        return replace(result, timings={"backbone": _ms(t0, t1), "solve": _ms(t1, time.perf_counter())})
+
+
+class PnPEstimator:
+    """The PnP baseline (`reloc.pose.pnp.estimate_pose_pnp`) against the candidate's retrieved
+    keyframes (its best-retrieved one when retrieval ranked none of its frames), their depth
+    rendered from its Gaussians. Confidence: the inlier share of the correspondences."""
+
+    config_fields = frozenset({"pnp", "pnp_references"})
+    prior_method = None
+
+    def __init__(self, ctx: EstimatorContext):
+        self.ctx = ctx
+
+    def prepare(self, submap: TrainedSubmap) -> Callable:
+        """The submap's keyframe references by frame name (the submap keeps them)."""
+        return submap.reference
+
+    def estimate(self, query: QueryImage, candidate: Candidate, prior: Optional[PoseResult] = None) -> PoseResult:
+        reference = self.prepare(candidate.submap)
+        t0 = time.perf_counter()
+        frames = candidate.top_frames[: self.ctx.settings.pnp_references] or (candidate.best_frame,)
+        references = [reference(f) for f in frames]
+        t1 = time.perf_counter()
+        result = estimate_pose_pnp(query.image, query.K, references, self.ctx.settings.pnp, self.ctx.matcher())
+        return replace(result, timings={"references": _ms(t0, t1), "pnp": _ms(t1, time.perf_counter())})
+
+
+class Refined:
+    """Method `base`'s pose refined by render-and-compare (`reloc.pose.refine.refine_pose`, with
+    PnP's matcher and RANSAC settings). A pose its render verified gets confidence 1 + inlier share
+    (above every unverified one); otherwise the base's pose and confidence stay. A failed base is
+    the result."""
+
+    def __init__(self, ctx: EstimatorContext, base: str):
+        self.ctx, self.prior_method = ctx, base
+        self.base = make_estimator(base, ctx)
+        self.config_fields = self.base.config_fields | {"refine", "pnp"}
+
+    def prepare(self, submap: TrainedSubmap):
+        return self.base.prepare(submap)
+
+    def estimate(self, query: QueryImage, candidate: Candidate, prior: Optional[PoseResult] = None) -> PoseResult:
+        """`prior`: the base's result for this (query, candidate), refined instead of estimating again."""
+        coarse = prior if prior is not None else self.base.estimate(query, candidate)
+        if not coarse.ok:
+            return coarse
+        t0 = time.perf_counter()
+        s = self.ctx.settings
+        fine = refine_pose(query.image, query.K, coarse.c2w_cv, candidate.submap.render, self.ctx.matcher(), s.refine, s.pnp)
+        return replace(fine, confidence=fine.confidence if fine.verified else coarse.confidence,
+                       timings={**coarse.timings, "refine": _ms(t0, time.perf_counter())},
+                       diagnostics={**fine.diagnostics, "base": coarse.diagnostics})
+
+
+ESTIMATORS: dict[str, Callable[[EstimatorContext], PoseEstimator]] = {
+    "6dgs-improved": lambda ctx: SixDGSEstimator(ctx, "improved"),
+    "6dgs-paper": lambda ctx: SixDGSEstimator(ctx, "paper"),
+    "pnp": PnPEstimator,
+    "6dgs-improved-refined": lambda ctx: Refined(ctx, "6dgs-improved"),
+    "pnp-refined": lambda ctx: Refined(ctx, "pnp"),
+}
+"""Method name -> factory of its estimator. `6dgs-<mode>`: 6DGS; `pnp`: the paper's baseline;
+`<method>-refined`: render-and-compare from that method's pose. The first three are the paper's
+comparison."""
+
+
+def make_estimator(name: str, ctx: EstimatorContext) -> PoseEstimator:
+    """The estimator registered as `name` (`ESTIMATORS`), built for `ctx`."""
+    try:
+        factory = ESTIMATORS[name]
+    except KeyError:
+        raise ValueError(f"unknown pose estimation method {name!r}; registered: {list(ESTIMATORS)}") from None
+    return factory(ctx)
