@@ -63,7 +63,8 @@ def main() -> None:
                     t0 = time.perf_counter()
                     res = refine_pose(query, K, start, render, matcher, RefineConfig())
                     rows.append({"frame": int(frame), "offset_m": metres, "offset_deg": degrees, "matcher": name,
-                                 "refined": res.verified, "rounds": len(res.diagnostics["rounds"]), "s": time.perf_counter() - t0,
+                                 "refined": res.verified, "rounds": len(res.diagnostics["rounds"]),
+                                 "s": time.perf_counter() - t0,
                                  "t_err_m": float(np.linalg.norm(res.c2w_cv[:3, 3] - gt[:3, 3])),
                                  "r_err_deg": float(rotation_angle_deg(res.c2w_cv[:3, :3], gt[:3, :3]))})  # fmt: skip
     table = Table(title=f"refinement against the ideal map ({args.world}, {w}x{h}, {len(frames)} keyframes x "

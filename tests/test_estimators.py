@@ -15,7 +15,7 @@ from reloc.eval.localize import DEFAULT_METHODS, METHODS, EvalConfig, evaluate
 from reloc.eval.report import summarise
 from reloc.pose.estimator import Candidate, PoseResult, QueryImage
 from reloc.pose.estimators import (ESTIMATORS, EstimatorContext, PnPEstimator, Refined, SixDGSEstimator,
-                                   make_estimator)  # fmt: skip
+                                   make_estimator)
 from reloc.pose.pnp import PnPConfig
 from reloc.world.config import PRESETS
 from reloc.world.terrain_view import keyframe_in_world, terrain_renderer
@@ -71,20 +71,20 @@ class WorldSubmaps:
 
 def test_registry_resolves_every_method_and_refuses_unknown_ones():
     assert METHODS == tuple(ESTIMATORS) == ("6dgs-improved", "6dgs-paper", "pnp", "6dgs-improved-refined",
-                                             "pnp-refined")  # fmt: skip
+                                             "pnp-refined")
     assert DEFAULT_METHODS == ("6dgs-improved", "6dgs-paper", "pnp")
     ctx = EstimatorContext(EvalConfig())
     built = {m: make_estimator(m, ctx) for m in METHODS}
     assert [built[m].mode for m in ("6dgs-improved", "6dgs-paper")] == ["improved", "paper"]
     assert isinstance(built["6dgs-paper"], SixDGSEstimator) and isinstance(built["pnp"], PnPEstimator)
     for method, base, cls in (("6dgs-improved-refined", "6dgs-improved", SixDGSEstimator),
-                              ("pnp-refined", "pnp", PnPEstimator)):  # fmt: skip
+                              ("pnp-refined", "pnp", PnPEstimator)):
         refined = built[method]
         assert isinstance(refined, Refined) and isinstance(refined.base, cls) and refined.prior_method == base
         assert "refine" in refined.config_fields and refined.base.config_fields < refined.config_fields
     assert all(built[m].prior_method is None and "refine" not in built[m].config_fields for m in DEFAULT_METHODS)
     with pytest.raises(ValueError, match=r"unknown pose estimation method 'pnp-fine'; registered: \['6dgs-improved', "
-                                         r"'6dgs-paper', 'pnp', '6dgs-improved-refined', 'pnp-refined'\]"):  # fmt: skip
+                                         r"'6dgs-paper', 'pnp', '6dgs-improved-refined', 'pnp-refined'\]"):
         make_estimator("pnp-fine", ctx)
 
 
@@ -102,7 +102,7 @@ def _retrieval(world, path, submaps):
         ranked = sorted(submaps.entries, key=lambda n: (n not in q.relevant_submaps, n))
         rows.append({"query": q.name, "top_frames": [],
                      "candidates": [{"rank": i + 1, "submap": n, "best_frame": "frame_00000"}
-                                    for i, n in enumerate(ranked)]})  # fmt: skip
+                                    for i, n in enumerate(ranked)]})
     path.write_text(json.dumps({"queries": rows}))
     return queries
 
@@ -117,7 +117,7 @@ def test_registered_estimators_run_through_evaluate(tiny_world, tmp_path, monkey
     truth = {q.name: c2w_cv_from_gl(q.c2w_gl_world) for q in queries}
     truth_calls, blind_calls = [], []
     monkeypatch.setitem(ESTIMATORS, "truth", lambda ctx: Counted(
-        lambda name, entry: invert_rigid(entry.T_world_submap) @ truth[name], truth_calls))  # fmt: skip
+        lambda name, entry: invert_rigid(entry.T_world_submap) @ truth[name], truth_calls))
     monkeypatch.setitem(ESTIMATORS, "blind", lambda ctx: Counted(lambda name, entry: None, blind_calls))
     monkeypatch.setitem(ESTIMATORS, "blind-refined", lambda ctx: Refined(ctx, "blind"))
     top_k = 3
@@ -140,8 +140,8 @@ def test_registered_estimators_run_through_evaluate(tiny_world, tmp_path, monkey
             elif r["method"] == "truth":
                 assert c["ok"] and c["failure"] == "" and c["confidence"] == 0.5 and c["ms"] >= 0.0
                 assert c["t_err_m"] < 1e-9 and c["r_err_deg"] < 1e-6
-                np.testing.assert_allclose(np.array(c["c2w_cv"]), invert_rigid(submaps.entries[c["submap"]].T_world_submap)
-                                           @ truth[r["query"]])  # fmt: skip
+                T_world_submap = submaps.entries[c["submap"]].T_world_submap
+                np.testing.assert_allclose(np.array(c["c2w_cv"]), invert_rigid(T_world_submap) @ truth[r["query"]])
             else:
                 assert not c["ok"] and c["failure"] == "sees nothing" and c["confidence"] == 0.0
                 assert c["c2w_cv"] is None and c["t_err_m"] is None and c["ms"] >= 0.0
@@ -166,7 +166,7 @@ def test_refine_settings_stay_out_of_an_evaluation_that_reads_none(tiny_world, t
     _retrieval(tiny_world, tmp_path / "retrieval.json", submaps)
     monkeypatch.setitem(ESTIMATORS, "blind", lambda ctx: Counted(lambda name, entry: None, []))
     evaluate(tiny_world, tmp_path / "retrieval.json", [], tmp_path / "out", EvalConfig(methods=("blind",), top_k=1),
-             submaps=submaps)  # fmt: skip
+             submaps=submaps)
     config = json.loads((tmp_path / "out" / "eval_config.json").read_text())["config"]
     assert "refine" not in config and config["methods"] == ["blind"]
 
@@ -196,7 +196,8 @@ def test_refined_wraps_its_base_and_refines_a_given_prior(terrain, monkeypatch):
     prior = PoseResult(start, 0.4, timings={"total": 12.5}, diagnostics={"from": "the record"})
     res = refined.estimate(query, candidate, prior)
     assert calls == [] and submap.renders == len(res.diagnostics["rounds"]) >= 1
-    t, r = float(np.linalg.norm(res.c2w_cv[:3, 3] - gt[:3, 3])), float(rotation_angle_deg(res.c2w_cv[:3, :3], gt[:3, :3]))
+    t = float(np.linalg.norm(res.c2w_cv[:3, 3] - gt[:3, 3]))
+    r = float(rotation_angle_deg(res.c2w_cv[:3, :3], gt[:3, :3]))
     assert res.verified and res.confidence > 1.0 and t < 0.05 and r < 0.2, (t, r, res.diagnostics["rounds"])
     assert res.timings["total"] == 12.5 and res.timings["refine"] > 0 and res.diagnostics["base"] == prior.diagnostics
     # Without one, it runs its base once and refines the same start to the same pose.

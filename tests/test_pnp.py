@@ -122,7 +122,8 @@ def test_pnp_recovers_keyframe_pose_from_neighbours(small_world, submap, matcher
     config = PnPConfig(matcher=matcher, matcher_kwargs=kwargs)
     res = estimate_pose_pnp(query.image, query.K, [_reference(kfs[m - 1]), _reference(kfs[m + 1])], config)
     assert res.ok, res.failure
-    assert len(res.diagnostics["matches_per_reference"]) == 2 and min(res.diagnostics["correspondences_per_reference"]) > 0
+    assert len(res.diagnostics["matches_per_reference"]) == 2
+    assert min(res.diagnostics["correspondences_per_reference"]) > 0
     assert res.diagnostics["inliers"] >= 30
     # Bounds: 0.3 m (the keyframes are metres apart) and 2 degrees.
     assert np.linalg.norm(res.c2w_cv[:3, 3] - query.c2w_cv[:3, 3]) < 0.3

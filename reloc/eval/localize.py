@@ -1,6 +1,7 @@
 """The relocalization evaluation loop behind `reloc-eval`: per query, its retrieved candidate
-submaps (a `reloc-retrieve` file), a pose per candidate from each method (6DGS in both modes,
-PnP against the candidate's retrieved keyframes with depth rendered from its Gaussians), errors
+submaps (a `reloc-retrieve` file), a pose per candidate from each method (a registered
+`reloc.pose.estimators` estimator: 6DGS in both modes, PnP against the candidate's retrieved
+keyframes with depth rendered from its Gaussians, either refined by render-and-compare), errors
 in the world frame. Records go to `results.jsonl` as they are produced, one line per (variant,
 method, query); a rerun skips what is there.
 
@@ -42,6 +43,7 @@ few renders match their query (docs/benchmarks.md, "Render-and-compare refinemen
 @dataclass(frozen=True)
 class EvalConfig:
     methods: tuple[str, ...] = DEFAULT_METHODS
+    """Registered methods (`reloc.pose.estimators.ESTIMATORS`)."""
     refine: RefineConfig = field(default_factory=RefineConfig)
     """Rounds and acceptance of the `-refined` methods (their matcher and RANSAC: `pnp`'s)."""
     top_k: int = 3

@@ -24,16 +24,13 @@ from .sixdgs_train import TrainConfig, load_sixdgs, sixdgs_path, train_sixdgs, v
 
 
 class EstimatorSettings(Protocol):
-    """The evaluation settings the methods read (`reloc.eval.localize.EvalConfig` has them)."""
+    """The evaluation settings the methods read, as `reloc.eval.localize.EvalConfig` documents them."""
 
     sixdgs: SixDGSConfig
-    """6DGS settings used when a module is missing and `train_missing` is set; a module keeps its own."""
     sixdgs_train: TrainConfig
     train_missing: bool
-    """Train missing 6DGS modules (next to the run's checkpoints) instead of failing."""
     pnp: PnPConfig
     pnp_references: int
-    """PnP: the candidate submap's best-retrieved keyframes matched against the query."""
     refine: RefineConfig
     device: str
 
@@ -140,7 +137,8 @@ class Refined:
             return coarse
         t0 = time.perf_counter()
         s = self.ctx.settings
-        fine = refine_pose(query.image, query.K, coarse.c2w_cv, candidate.submap.render, self.ctx.matcher(), s.refine, s.pnp)
+        fine = refine_pose(query.image, query.K, coarse.c2w_cv, candidate.submap.render, self.ctx.matcher(), s.refine,
+                           s.pnp)
         return replace(fine, confidence=fine.confidence if fine.verified else coarse.confidence,
                        timings={**coarse.timings, "refine": _ms(t0, time.perf_counter())},
                        diagnostics={**fine.diagnostics, "base": coarse.diagnostics})

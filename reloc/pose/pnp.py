@@ -107,7 +107,8 @@ def solve_pnp(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, config: PnP
     inliers = np.zeros(n, bool)
     inliers[idx.ravel()] = True
     if inliers.sum() < config.min_inliers:
-        return _result(None, inliers, matches, corr, f"too few RANSAC inliers ({int(inliers.sum())} < {config.min_inliers})")
+        return _result(None, inliers, matches, corr,
+                       f"too few RANSAC inliers ({int(inliers.sum())} < {config.min_inliers})")
     rvec, tvec = cv2.solvePnPRefineLM(obj[inliers], img[inliers], Kd, None, rvec, tvec)
     # OpenCV returns world(submap)-to-camera: x_cam = R x_world + t; invert to camera-to-submap.
     w2c = rigid(cv2.Rodrigues(rvec)[0], tvec.ravel())
@@ -157,7 +158,8 @@ def refine_pnp(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, c2w_init: 
         c2w = invert_rigid(rigid(cv2.Rodrigues(rvec)[0], tvec.ravel()))
     inliers = reprojection_errors(obj, img, Kd, c2w) < reprojection_px
     if inliers.sum() < min_inliers:
-        return _result(None, inliers, failure=f"too few inliers after refinement ({int(inliers.sum())} < {min_inliers})")
+        return _result(None, inliers,
+                       failure=f"too few inliers after refinement ({int(inliers.sum())} < {min_inliers})")
     return _result(c2w, inliers)
 
 
