@@ -1,7 +1,7 @@
 """Fused stand-ins for pieces of splatfacto's training step: the same numbers in fewer kernel launches.
 
-On a GPU the training step is host-bound (docs/benchmarks.md, the 2026-12-15 profile: a photometric
-step keeps the H200 busy ~5 of its ~15 ms): the host's time per launched op is the cost, so
+On a GPU the training step is host-bound (a photometric step profiled on an H200
+keeps it busy ~5 of its ~15 ms): the host's time per launched op is the cost, so
 the step gets faster with fewer ops, not with faster kernels.
 
 - `FusedSSIM`: pytorch_msssim's `SSIM` (as splatfacto builds it) filters its five maps one by one,

@@ -1,7 +1,7 @@
 """CUDA graphs for fixed-shape pieces of the training step: one replay instead of hundreds of launches.
 
 The geometric losses are some 1,100 small ops and 400 kernel launches per step (forward and
-backward); on a GPU the step is host-bound (docs/benchmarks.md, 2026-12-15 profile), so launching
+backward); on a GPU the step is host-bound (docs/results.md, "Training cost"), so launching
 them cost more than running them. Their inputs have fixed shapes at each resolution of the schedule
 and they never wait for the GPU (losses.py is written sync-free for this), so `GraphCache` captures
 their forward and backward once per input signature with `torch.cuda.make_graphed_callables` and

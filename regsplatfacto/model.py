@@ -62,13 +62,13 @@ class RegSplatfactoModelConfig(SplatfactoModelConfig):
     """Screen-space gradient that drives densification. "total": one RGB+ED pass, every loss feeds
     the statistic (the paper's reference code). "photometric": the colour pass's alone; depth is
     rendered in a second pass over the same projection (`raster.render_expected_depth`), so the
-    geometric losses still move every Gaussian but add none. Measured (docs/benchmarks.md): on the
-    CPU no faster and slightly worse at 300 steps; on an H200 the second pass's backward costs
-    ~5-7 ms per step more than it saves, so "total" stays the default."""
+    geometric losses still move every Gaussian but add none. Measured (docs/results.md, "Training options"): on
+    the CPU no faster and slightly worse at 300 steps; on a GPU the second pass's backward costs
+    2-7 ms per step more than it saves, so "total" stays the default."""
     max_gaussians: int = 0
     """Gaussian budget: densification stops growing the count past it, keeping the candidates of
     largest screen-space gradient (`SyncFreeDefaultStrategy.max_gaussians`); 0: no budget, as the
-    paper. A step costs about in proportion to the count once the host keeps up (docs/benchmarks.md)."""
+    paper."""
     cuda_graphs: bool = True
     """On a GPU, capture the geometric losses (forward and backward) in CUDA graphs, one per
     resolution of the schedule and set of active terms (regsplatfacto/graphs.py): the same numbers

@@ -1,10 +1,10 @@
-"""Every use of gsplat's and nerfstudio's private internals, in one place, for exactly one release of each.
+"""Every use of gsplat's and nerfstudio's private internals, in one place, for exactly one version of each.
 
 regsplatfacto extends splatfacto (nerfstudio) and gsplat's `DefaultStrategy` where they offer no
 public hook: it overrides private methods, mirrors private code, and calls private functions. Those
-change between releases without notice, so they are all here, each with a docstring naming the
+change between versions without notice, so they are all here, each with a docstring naming the
 upstream code it mirrors or replaces and why, and this module refuses to import against any other
-release than `SUPPORTED` (pyproject.toml pins the same). Porting to a new release means re-reading
+version than `SUPPORTED` (pyproject.toml pins the same). Porting to a new version means re-reading
 the upstream code named here and updating `SUPPORTED`; the rest of regsplatfacto reaches upstream
 privates only through this module.
 
@@ -27,12 +27,12 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 SUPPORTED = {"gsplat": "1.4.0", "nerfstudio": "1.1.5"}
-"""The releases whose internals this module mirrors (pyproject.toml pins the same)."""
+"""The versions whose internals this module mirrors (pyproject.toml pins the same)."""
 
 
 def check_versions() -> None:
-    """Raise ImportError unless the installed gsplat and nerfstudio are the `SUPPORTED` releases
-    (a local build label such as gsplat's `1.4.0+pt24cu124` counts as its release)."""
+    """Raise ImportError unless the installed gsplat and nerfstudio are the `SUPPORTED` versions
+    (a local build label such as gsplat's `1.4.0+pt24cu124` counts as its version)."""
     installed = {}
     for name in SUPPORTED:
         try:
@@ -47,7 +47,7 @@ def check_versions() -> None:
         raise ImportError(f"{message} Fix: pip install {pins}")
 
 
-check_versions()  # before importing them: another release may fail to import, or import and misbehave
+check_versions()  # before importing them: another version may fail to import, or import and misbehave
 
 import numpy as np
 import torch

@@ -34,7 +34,7 @@ from regsplatfacto.upstream import SyncFreeDefaultStrategy
 
 VERSIONS = [
     ({"gsplat": "1.4.0", "nerfstudio": "1.1.5"}, True),
-    ({"gsplat": "1.4.0+pt24cu124", "nerfstudio": "1.1.5"}, True),  # a local build of the release
+    ({"gsplat": "1.4.0+pt24cu124", "nerfstudio": "1.1.5"}, True),  # a local build of the version
     ({"gsplat": "1.5.0", "nerfstudio": "1.1.5"}, False),
     ({"gsplat": "1.4.0", "nerfstudio": "1.1.6"}, False),
     ({"gsplat": "1.4.0"}, False),  # nerfstudio not installed
@@ -42,7 +42,7 @@ VERSIONS = [
 
 
 @pytest.mark.parametrize("installed, ok", VERSIONS)
-def test_version_check_names_the_supported_and_installed_releases_and_the_fix(monkeypatch, installed, ok):
+def test_version_check_names_the_supported_and_installed_versions_and_the_fix(monkeypatch, installed, ok):
     def version(name):
         if name not in installed:
             raise importlib.metadata.PackageNotFoundError(name)
@@ -61,7 +61,7 @@ def test_version_check_names_the_supported_and_installed_releases_and_the_fix(mo
     assert message.endswith("Fix: pip install gsplat==1.4.0 nerfstudio==1.1.5")
 
 
-def test_import_fails_before_loading_another_release():
+def test_import_fails_before_loading_another_version():
     """The check runs when the module is imported, before gsplat or nerfstudio is loaded."""
     code = textwrap.dedent("""
         import importlib.metadata, sys

@@ -37,7 +37,7 @@ METHODS = tuple(ESTIMATORS)
 """The registered methods (`reloc.pose.estimators.ESTIMATORS`)."""
 DEFAULT_METHODS = METHODS[:3]
 """The paper's comparison. The refined methods are opt-in: on the CPU demo's maps (160x120, ~20 dB)
-few renders match their query (docs/benchmarks.md, "Render-and-compare refinement")."""
+few renders match their query (docs/results.md, "Render-and-compare refinement")."""
 
 
 @dataclass(frozen=True)

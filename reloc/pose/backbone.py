@@ -7,7 +7,7 @@
   ships; the stride-16 block output (112 ch) concatenated with the stride-32 one (320 ch),
   upsampled.
 
-Unlike the released 6DGS (short side 256, centre crop 224: up to half of a wide image lost), the
+Unlike the published 6DGS (short side 256, centre crop 224: up to half of a wide image lost), the
 whole image is used: an aspect-preserving resize to `short_side`, rounded to whole patches.
 """
 

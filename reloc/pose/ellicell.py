@@ -1,7 +1,6 @@
 """Radiant Ellicell ray casting on each Gaussian's own ellipsoid, and the choice of casting Gaussians.
 
-Definition implemented here (our own construction from the maths; see
-`/work/shared/research/6dgs.md` §1.3–1.4 for the paper and the released code):
+Definition implemented here (our own construction from the maths of the paper, Sec. 4.1–4.2):
 
 - The ellipsoid is the Gaussian's 1-sigma surface in its *own* local frame: local axis i has
   semi-axis `scales[i]` and maps to the submap frame through the quaternion's rotation `R_g`
@@ -24,8 +23,8 @@ Definition implemented here (our own construction from the maths; see
   `mean + R_g u`; ray direction = `normalize(R_g u)` (radial, the same supporting line through the
   mean as the paper's), or optionally the outward surface normal `normalize(R_g (u / s^2))`.
 
-Differences from the released code (6dgs.md §1.4): no axis permutation (the released code slices
-along scale_x but lays it on local z); cells are equal in *area* in both directions (the released
+Differences from the published code: no axis permutation (the published code slices
+along scale_x but lays it on local z); cells are equal in *area* in both directions (the published
 code's CDF lookup returns angles uniform in theta, not equal arc); no zero-cell rings and no >=3
 clamp (fixed total `cells` per Gaussian, so needles do not emit more rays than spheres); surface
 area from quadrature rather than Knud Thomsen's approximation.

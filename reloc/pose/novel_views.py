@@ -9,7 +9,7 @@ over unmapped ground, or whose render covers less of the image than the less-cov
 renders do (the camera looks past the reconstructed area; the sky, empty in both, counts the
 same), is drawn again. The sky renders black, as regsplatfacto's default background.
 
-Measured (docs/benchmarks.md, "Training on views rendered away from the trajectory"): small
+Measured (docs/results.md, "6DGS: training on views rendered away from the trajectory"): small
 gains on queries near the trajectory, none far from it, and worse training views; so the default
 is keyframes only.
 

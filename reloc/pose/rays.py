@@ -1,7 +1,7 @@
 """The ray set of a submap for 6DGS: which Gaussians cast rays, the Ellicell rays they cast, and
 which of those rays can meet a camera.
 
-Differences from the released 6DGS code (`/work/shared/research/6dgs.md` §1.2–1.3, §6):
+Differences from the published 6DGS code:
 - casting Gaussians are chosen by opacity and by how many keyframes see them, with one per voxel
   for spatial coverage (`select_casting_gaussians`), not 1000 uniformly random ones;
 - Ellicell cells lie on each Gaussian's own axes and are equal in area (`ellicell`);

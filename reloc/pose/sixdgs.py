@@ -1,6 +1,6 @@
 """6DGS (Bortolon et al., ECCV 2024), our implementation: the query's pose from rays cast by the
-Gaussians, scored against the query's patch features by attention (paper Sec. 4; details and the
-released code's faults in `/work/shared/research/6dgs.md`).
+Gaussians, scored against the query's patch features by attention (paper Sec. 4; where and why
+it departs from the published code is said at each place).
 
 One module per submap (`SixDGS`): a ray encoder psi(o, d, c) and a single-head scorer. For a query
 with patch tokens `F [M, C]` and ray keys `K [N, d]`:
@@ -8,8 +8,8 @@ with patch tokens `F [M, C]` and ray keys `K [N, d]`:
     A      = softmax over rays;  s_hat_j = sum_i A_ij         (sum_j s_hat_j = M)
 The pose (`estimate_pose`) comes from the top-k rays, one per Gaussian:
 - `paper`: the camera centre by score-weighted least squares on the lines (as the paper's
-  Eq. 17 states; the released code drops the weights), the optical axis as the negated weighted
-  mean ray direction and the roll from an up vector. The released code learns that up vector with
+  Eq. 17 states; the published code drops the weights), the optical axis as the negated weighted
+  mean ray direction and the roll from an up vector. The published code learns that up vector with
   a 13.5 M-parameter head whose target is the keyframes' mean y-axis, a constant; we use the
   constant itself.
 - `improved`: a robust (RANSAC + IRLS) score-weighted centre; the rotation from ray-pixel
@@ -204,7 +204,7 @@ def ray_scores(logits: Tensor) -> Tensor:
 
 def top_rays_one_per_gaussian(scores: Tensor, gaussian: Tensor, k: int) -> Tensor:
     """Indices `[<=k]` of the best-scored rays, keeping only each Gaussian's best ray (paper Sec. 4.5,
-    which the released code does not enforce)."""
+    which the published code does not enforce)."""
     best = torch.full((int(gaussian.max()) + 1,), -float("inf"), dtype=scores.dtype, device=scores.device)
     best.scatter_reduce_(0, gaussian, scores, reduce="amax")
     is_best = scores >= best[gaussian]

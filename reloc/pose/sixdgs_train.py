@@ -1,10 +1,10 @@
 """Training a submap's 6DGS module on its keyframes, saving it, resuming it, loading it.
 
-Supervision (paper Sec. 4.4; `/work/shared/research/6dgs.md` §2), per keyframe with centre C:
+Supervision (paper Sec. 4.4), per keyframe with centre C:
 - ray targets: `h_j` = distance from C to ray j's half-line, `delta_j = 1 - tanh(h_j / lambda)`,
   kept only for rays whose Gaussian the keyframe sees (its centre projects into the image; the
-  released code only tests "in front"), normalised to the softmax budget `s = delta M / sum delta`.
-  `lambda` is a fraction of the submap's extent (the released code: 1 scene unit, which in a
+  published code only tests "in front"), normalised to the softmax budget `s = delta M / sum delta`.
+  `lambda` is a fraction of the submap's extent (the published code: 1 scene unit, which in a
   metric map of tens of metres makes the targets needle-sharp).
 - score loss: `kl` (default): KL(s/M || s_hat/M), the targets and scores as distributions over
   rays; `mse`: the paper's mean squared error on s_hat.
