@@ -1,6 +1,6 @@
 """Radiant Ellicell ray casting on each Gaussian's own ellipsoid, and the choice of casting Gaussians.
 
-Definition implemented here (our own construction from the maths of the paper, Sec. 4.1–4.2):
+Definition implemented here (our own construction from the maths of the 6DGS paper):
 
 - The ellipsoid is the Gaussian's 1-sigma surface in its *own* local frame: local axis i has
   semi-axis `scales[i]` and maps to the submap frame through the quaternion's rotation `R_g`
