@@ -1,14 +1,18 @@
 """`reloc-demo --out DIR`: the whole pipeline, end to end: by default on the CPU in a few minutes,
-the README's main job. Each stage is the command a user would run, printed before it runs, with its
-outputs under DIR; a stage whose outputs exist is skipped, so a rerun resumes.
+the README's main job. The stages run in this process (reloc/pipeline.py, the functions behind the
+`reloc-*` commands), each announced with its outputs under DIR; only training runs as a child
+process (`ns-train`). A stage whose outputs exist is skipped, so a rerun resumes.
 
-1. `reloc-synth small` (or another --preset, or `--world DIR`, an existing map) and `reloc-validate`;
-2. `reloc-mvs` plane-sweep priors for the submaps to train;
-3. `ns-train` of the photometric baseline and the full method on them (or --methods), with a
-   CPU-sized schedule (or the paper's: --schedule paper);
-4. `reloc-recon` (Table I), `reloc-index` + `reloc-retrieve` (candidate submaps per query);
-5. `reloc-eval` (6DGS in both modes and PnP, 6DGS modules trained on the way) over the queries
-   relevant to the trained submaps; then the recall table and DIR/eval/report.md.
+1. `synth` of the `small` world (or another --preset, or `--world DIR`, an existing map) and `validate`;
+2. `mvs`: plane-sweep priors for the submaps to train;
+3. `ns-train` of the photometric baseline and the full method on them (or --methods);
+4. `recon` (Table I), `index` + `retrieve` (candidate submaps per query);
+5. `eval` (6DGS in both modes and PnP, 6DGS modules trained on the way) over the queries relevant
+   to the trained submaps; then the recall table and DIR/eval/report.md.
+
+--profile names the training schedule and the 6DGS module (reloc/presets.py): `cpu` (default:
+CPU-sized, 300 steps) or `paper` (the paper's 20,000-step schedule and 6DGS module, for a GPU);
+--steps and --sixdgs-steps rescale the profile's.
 
 Only the trained submaps can be localized against, so the evaluation keeps the queries that
 overlap one of them (written to DIR/queries_eval.json); a query whose retrieval misses it still
@@ -19,71 +23,81 @@ CPU), `configs/demo/s3li_gpu.yaml` (the paper's setting on a GPU).
 
 from __future__ import annotations
 
+import copy
 import json
-import shutil
-import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Literal
 
 from rich.console import Console
 from rich.table import Table
 
-from splatmap.submap import SubmapFormatError
 from reloc.cli import config_file
-from splatmap.mapdata import load_map
+from reloc.cli import eval as eval_cli
+from reloc.cli import index as index_cli
+from reloc.cli import mvs as mvs_cli
+from reloc.cli import recon as recon_cli
+from reloc.cli import retrieve as retrieve_cli
+from reloc.cli import synth as synth_cli
+from reloc.cli import validate as validate_cli
+from reloc.eval.localize import EvalConfig
+from reloc.mvs.planesweep import PlaneSweepConfig
+from reloc.mvs.views import NotEnoughSourceViews
+from reloc.pipeline import (
+    EvalStage,
+    IndexStage,
+    MVSStage,
+    ReconStage,
+    RetrieveStage,
+    StageError,
+    SynthStage,
+    TrainStage,
+    ValidateStage,
+    check_methods,
+    evaluate,
+    index,
+    latest_run,
+    ns_train_argv,
+    recon,
+    retrieve,
+    synth,
+    train,
+    validate,
+)
+from reloc.presets import PROFILES, Profile, ProfileName
 from reloc.retrieval.descriptors import DEFAULT_DESCRIPTOR, DescriptorName
+from reloc.retrieval.index import IndexFormatError
+from reloc.retrieval.weights import MissingWeightsError, WeightsFormatError
+from reloc.world.config import PRESETS
+from splatmap.mapdata import load_map
+from splatmap.submap import SubmapFormatError
 
-
-def train_args(steps: int, schedule: Literal["scaled", "paper"] = "scaled") -> list[str]:
-    """ns-train options for `steps` steps. `scaled`: CPU-sized, full resolution from the start;
-    refinement, SH growth and the Chamfer ramp compressed to `steps` (the paper's 2k→8k ramp over
-    20k steps, scaled). `paper`: the methods' own schedule (the paper's, for 20,000 steps)."""
-    common = ["--vis", "tensorboard", "--max-num-iterations", str(steps), "--steps-per-eval-image", "0",
-              "--steps-per-eval-all-images", "0", "--steps-per-eval-batch", "0"]  # fmt: skip
-    if schedule == "paper":
-        return common
-    return [*common, "--pipeline.model.num-downscales", "0", "--pipeline.model.warmup-length", str(steps // 5),
-            "--pipeline.model.refine-every", str(max(1, steps // 10)),
-            "--pipeline.model.sh-degree-interval", str(steps // 5),
-            "--pipeline.model.chamfer-start", str(steps // 10), "--pipeline.model.chamfer-end", str(2 * steps // 5),
-            "--pipeline.model.num-random", "20000"]  # fmt: skip
-
-
-def sixdgs_args(steps: int, size: Literal["cpu", "paper"] = "cpu") -> list[str]:
-    """reloc-eval options for the 6DGS modules trained on the way. `paper`: the module's defaults
-    (the paper's, sized for a GPU). `cpu`: 20 Ellicell cells instead of the paper's 50 keep the
-    demo's evaluation at ~2.7 min instead of ~5.7 min (docs/benchmarks.md compares the two)."""
-    args = ["--eval.sixdgs-train.steps", str(steps)]
-    if size == "paper":
-        return args
-    return [*args, "--eval.sixdgs.width", "128", "--eval.sixdgs.rays.cells", "20",
-            "--eval.sixdgs.rays.max-gaussians", "800", "--eval.sixdgs.short-side", "192",
-            "--eval.sixdgs-train.batch", "4"]  # fmt: skip
+STAGE_ERRORS = (StageError, SubmapFormatError, NotEnoughSourceViews, IndexFormatError, MissingWeightsError,
+                WeightsFormatError, ValueError, FileNotFoundError)
+"""What a stage raises for bad inputs: reported as the commands report them, without a traceback."""
 
 
 @dataclass
 class DemoCommand:
     out: Path = Path("outputs/demo")
     """Everything the demo writes (the world too, unless --world)."""
-    world: Optional[Path] = None
+    world: Path | None = None
     """Run on this existing map folder instead of generating the --preset world into OUT/world."""
     preset: str = "small"
     """The reloc-synth preset generated when --world is not given."""
-    submaps: Optional[list[str]] = None
+    submaps: list[str] | None = None
     """Submaps to train and localize against (default: the one most queries overlap)."""
     methods: list[str] = field(default_factory=lambda: ["regsplatfacto-photo", "regsplatfacto"])
     """ns-train methods to train and compare."""
-    steps: int = 300
-    """Training steps per method and submap."""
-    schedule: Literal["scaled", "paper"] = "scaled"
-    """scaled: the paper's schedule compressed to --steps at full resolution (CPU-sized); paper: the methods' own."""
-    sixdgs_steps: int = 200
-    """Training steps of each 6DGS module."""
-    sixdgs_size: Literal["cpu", "paper"] = "cpu"
-    """cpu: a smaller 6DGS module (width 128, 20 cells, 800 Gaussians, 192 px); paper: the module's defaults."""
+    profile: ProfileName = "cpu"
+    """Training schedule and 6DGS module (reloc/presets.py): cpu (CPU-sized) or paper (the paper's, for a GPU)."""
+    steps: int | None = None
+    """Training steps per method and submap; the profile's schedule scales with them (default: the profile's)."""
+    sixdgs_steps: int | None = None
+    """Training steps of each 6DGS module (default: the profile's)."""
     descriptor: DescriptorName = DEFAULT_DESCRIPTOR
     """reloc-index's global descriptor (salad needs your dino_salad.ckpt)."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
@@ -100,41 +114,21 @@ class DemoCommand:
 
         return "cuda" if torch.cuda.is_available() else "cpu"
 
-
-def train_command(cmd: DemoCommand, method: str, data: Path, runs: Path, device: str) -> list[str]:
-    """ns-train's arguments for one method on one submap folder, its run written under `runs`."""
-    return [method, "--output-dir", str(runs), "--machine.device-type", device, *train_args(cmd.steps, cmd.schedule),
-            "metric-submap", "--data", str(data)]  # fmt: skip
+    def settings(self) -> Profile:
+        """The named profile at this command's step counts."""
+        return PROFILES[self.profile].at(self.steps, self.sixdgs_steps)
 
 
-def eval_options(cmd: DemoCommand, device: str) -> list[str]:
-    """reloc-eval's `--eval.*` options: candidates, device, and the 6DGS modules trained on the way."""
-    return ["--eval.top-k", str(cmd.top_k), "--eval.device", device, "--eval.train-missing",
-            *sixdgs_args(cmd.sixdgs_steps, cmd.sixdgs_size)]  # fmt: skip
+def train_stage(cmd: DemoCommand, method: str, data: Path, runs: Path, device: str) -> TrainStage:
+    """The training of one method on one submap folder, its run written under `runs`."""
+    return TrainStage(method, data, runs, cmd.settings().schedule, device)
 
 
-class StageError(RuntimeError):
-    pass
-
-
-def _tool(name: str) -> str:
-    """The console script `name` of this environment."""
-    here = Path(sys.executable).parent / name
-    found = str(here) if here.is_file() else shutil.which(name)
-    if found is None:
-        raise StageError(f"`{name}` is not installed next to {sys.executable} nor on PATH; install the package "
-                         "(scripts/setup_env.sh)")  # fmt: skip
-    return found
-
-
-def check_methods(methods: list[str]) -> None:
-    """Fail before any stage runs when a method is not an ns-train method (a typo in --methods or in
-    a config file would otherwise surface only after the world and MVS stages)."""
-    from nerfstudio.configs.method_configs import all_methods  # ns-train's registry, plugins included
-
-    unknown = [m for m in methods if m not in all_methods]
-    if unknown:
-        raise StageError(f"--methods {unknown}: not ns-train methods; these are: {', '.join(sorted(all_methods))}")
+def eval_config(cmd: DemoCommand, device: str) -> EvalConfig:
+    """The evaluation's settings: candidates, device, and the profile's 6DGS modules trained on the way."""
+    profile = cmd.settings()
+    return EvalConfig(top_k=cmd.top_k, device=device, train_missing=True, sixdgs=copy.deepcopy(profile.sixdgs),
+                      sixdgs_train=copy.deepcopy(profile.sixdgs_train))
 
 
 def pick_submaps(queries_file: Path, count: int = 1) -> list[str]:
@@ -154,28 +148,29 @@ def write_eval_queries(queries_file: Path, submaps: list[str], out: Path) -> int
     keep = [q for q in meta["queries"] if set(q.get("relevant_submaps", [])) & set(submaps)]
     if not keep:
         raise StageError(f"{queries_file}: no query lists any of {submaps} in its relevant_submaps, so none can be "
-                         "localized against them; choose other --submaps")  # fmt: skip
+                         "localized against them; choose other --submaps")
     out.write_text(json.dumps({**meta, "queries": keep, "demo_subset": f"queries relevant to {submaps}"}, indent=1))
     return len(keep)
 
 
 class Stages:
-    """Runs the stages' commands, skipping those whose output exists, and keeps their timings."""
+    """Runs the stages in this process, skipping those whose output exists, and keeps their timings."""
 
     def __init__(self, console: Console):
         self.console, self.timings = console, {}
 
-    def run(self, name: str, argv: list[str], done: Optional[Path] = None) -> None:
+    def run(self, name: str, stage: Callable[[], object], done: Path | None = None, show: str = ""):
+        """`stage()` unless `done` exists; `show`: what it does, printed before it runs."""
         if done is not None and done.exists():
             self.console.print(f"[dim]· {name}: {done} exists, skipped")
-            return
+            return None
         self.console.rule(f"[bold]{name}")
-        self.console.print("$ " + " ".join(argv), soft_wrap=True, highlight=False)
+        if show:
+            self.console.print(show, soft_wrap=True, highlight=False)
         start = time.perf_counter()
-        rc = subprocess.run(argv).returncode
+        result = stage()
         self.timings[name] = round(time.perf_counter() - start, 1)
-        if rc != 0:
-            raise StageError(f"stage {name!r} failed (exit {rc}): {' '.join(argv)}")
+        return result
 
 
 def run_demo(cmd: DemoCommand, console: Console) -> dict:
@@ -186,10 +181,15 @@ def run_demo(cmd: DemoCommand, console: Console) -> dict:
     start = time.perf_counter()
     world, device = cmd.world or out / "world", cmd.torch_device()
     if cmd.world is None:
-        stages.run("world", [_tool("reloc-synth"), cmd.preset, "--out", str(world)], done=world / "manifest.json")
+        if cmd.preset not in PRESETS:
+            raise StageError(f"--preset {cmd.preset!r}: not a reloc-synth preset; these are: {', '.join(PRESETS)}")
+        synth_cfg = SynthStage(world, copy.deepcopy(PRESETS[cmd.preset][1]), cmd.preset)
+        stages.run("world", lambda: synth_cli.show(synth(synth_cfg), synth_cfg, console), done=world / "manifest.json",
+                   show=f"reloc-synth {cmd.preset} --out {world}")
     elif not (world / "map.json").is_file():
         raise StageError(f"--world {world}: holds no map.json")
-    stages.run("validate", [_tool("reloc-validate"), str(world)])
+    validate_cfg = ValidateStage(world)
+    stages.run("validate", lambda: validate_cli.show(validate(validate_cfg), validate_cfg, console))
     names = [e.name for e in load_map(world)]
     submaps = cmd.submaps or pick_submaps(world / "queries.json")
     unknown = set(submaps) - set(names)
@@ -197,31 +197,31 @@ def run_demo(cmd: DemoCommand, console: Console) -> dict:
         raise StageError(f"--submaps {sorted(unknown)} are not in {world / 'map.json'} (it has {names})")
     console.print(f"training and localizing against {', '.join(submaps)}")
 
-    stages.run("mvs", [_tool("reloc-mvs"), "--map", str(world), "--submaps", *submaps, "--out", str(out / "mvs.json"),
-                       "--planesweep.device", device], done=out / "mvs.json")  # fmt: skip
+    mvs_cfg = MVSStage(world, submaps=submaps, out=out / "mvs.json", planesweep=PlaneSweepConfig(device=device))
+    stages.run("mvs", lambda: mvs_cli.show(mvs_cli.run_with_progress(mvs_cfg, console), console), done=mvs_cfg.out)
     runs = out / "runs"
+    configs = []
     for s in submaps:
         for m in cmd.methods:
-            existing = sorted((runs / s / m).glob("*/nerfstudio_models/*.ckpt"))
-            stages.run(f"train {m} {s}", [_tool("ns-train"), *train_command(cmd, m, world / s, runs, device)],
-                       done=existing[-1] if existing else None)  # fmt: skip
-    configs = [str(p) for s in submaps for m in cmd.methods for p in sorted((runs / s / m).glob("*/config.yml"))[-1:]]
-    stages.run("recon", [_tool("reloc-recon"), "--checkpoints", *configs, "--out", str(out / "recon.json")],
-               done=out / "recon.json")  # fmt: skip
-    stages.run("index", [_tool("reloc-index"), "--map", str(world), "--out", str(out / "index"),
-                         "--descriptor", cmd.descriptor, "--device", device],
-               done=out / "index" / "index.faiss")  # fmt: skip
-    stages.run("retrieve", [_tool("reloc-retrieve"), "--map", str(world), "--queries", str(world / "queries.json"),
-                            "--index", str(out / "index"), "--out", str(out / "retrieval.json"), "--device", device],
-               done=out / "retrieval.json")  # fmt: skip
+            stage = train_stage(cmd, m, world / s, runs, device)
+            stages.run(f"train {m} {s}", lambda stage=stage: train(stage), done=latest_run(runs, s, m),
+                       show="$ ns-train " + " ".join(ns_train_argv(stage)))
+            configs.append(latest_run(runs, s, m))
+    recon_cfg = ReconStage(configs, out / "recon.json")
+    stages.run("recon", lambda: console.print(recon_cli.table_i(recon(recon_cfg))), done=recon_cfg.out)
+    index_cfg = IndexStage(world, cmd.descriptor, out=out / "index", device=device)
+    stages.run("index", lambda: index_cli.show(*index(index_cfg), console), done=out / "index" / "index.faiss")
+    retrieve_cfg = RetrieveStage(world, world / "queries.json", out / "retrieval.json", index=out / "index",
+                                 device=device)
+    stages.run("retrieve", lambda: retrieve_cli.show(retrieve(retrieve_cfg), retrieve_cfg, console), done=retrieve_cfg.out)
     n_eval = write_eval_queries(world / "queries.json", submaps, out / "queries_eval.json")
-    stages.run("eval", [_tool("reloc-eval"), "--map", str(world), "--retrieval", str(out / "retrieval.json"),
-                        "--runs", str(runs), "--out", str(out / "eval"), "--queries", str(out / "queries_eval.json"),
-                        "--variants", *cmd.methods, "--recon", str(out / "recon.json"), "--panels", str(cmd.panels),
-                        *eval_options(cmd, device)])  # fmt: skip
-    record = {"world": str(world), "submaps": submaps, "methods": cmd.methods, "steps": cmd.steps, "device": device,
-              "eval_queries": n_eval, "stage_seconds": stages.timings, "seconds": round(time.perf_counter() - start, 1),
-              "settings": json.loads(json.dumps(asdict(cmd), default=str))}  # fmt: skip
+    eval_cfg = EvalStage(world, retrieve_cfg.out, [runs], out / "eval", out / "queries_eval.json", list(cmd.methods),
+                         recon_cfg.out, cmd.panels, eval_config(cmd, device))
+    stages.run("eval", lambda: eval_cli.show(evaluate(eval_cfg), eval_cfg, console))
+    record = {"world": str(world), "submaps": submaps, "methods": cmd.methods, "steps": cmd.settings().schedule.steps,
+              "device": device, "eval_queries": n_eval, "stage_seconds": stages.timings,
+              "seconds": round(time.perf_counter() - start, 1),
+              "settings": json.loads(json.dumps(asdict(cmd), default=str))}
     (out / "demo.json").write_text(json.dumps(record, indent=1) + "\n")
     return record
 
@@ -240,7 +240,7 @@ def results_table(summary: dict) -> Table:
             table.add_row(variant if i == 0 else "", f"{r['chamfer']:.3f}" if r and i == 0 else "",
                           f"{r['psnr']:.2f}" if r and i == 0 else "", estimator, *(f"{rec[k]:.3f}" for k in keys),
                           "–" if med["t_m"] is None else f"{med['t_m']:.2f}",
-                          "–" if med["r_deg"] is None else f"{med['r_deg']:.1f}")  # fmt: skip
+                          "–" if med["r_deg"] is None else f"{med['r_deg']:.1f}")
     return table
 
 
@@ -249,7 +249,7 @@ def main() -> None:
     console = Console()
     try:
         record = run_demo(cmd, console)
-    except (StageError, SubmapFormatError) as err:
+    except STAGE_ERRORS as err:
         console.print(f"[red]reloc-demo: {err}")
         sys.exit(1)
     table = Table(title=f"reloc-demo stages ({record['seconds']:.0f} s in all this run)")

@@ -4,26 +4,13 @@ keyframes — as JSON keyed by config path, plus the table averaged per method."
 
 from __future__ import annotations
 
-import json
-from dataclasses import dataclass
-from pathlib import Path
-
 from rich.console import Console
 from rich.progress import track
 from rich.table import Table
 
-from reloc.checkpoints import load_pipeline
 from reloc.cli import config_file
-from reloc.eval.recon import reconstruction_metrics
 from reloc.eval.table_i import table_i_rows
-
-
-@dataclass
-class ReconCommand:
-    checkpoints: list[Path]
-    """Run configs (`outputs/<submap>/<method>/<timestamp>/config.yml`)."""
-    out: Path
-    """JSON file to write."""
+from reloc.pipeline import ReconStage, recon
 
 
 def table_i(results: dict) -> Table:
@@ -33,18 +20,13 @@ def table_i(results: dict) -> Table:
         table.add_column(col, justify="right")
     for r in table_i_rows(results):
         table.add_row(r["label"], str(r["submaps"]), f"{r['chamfer']:.3f}", f"{r['psnr']:.2f}", f"{r['ssim']:.3f}",
-                      "n/a" if r["lpips"] is None else f"{r['lpips']:.3f}", f"{r['gaussians']:,.0f}")  # fmt: skip
+                      "n/a" if r["lpips"] is None else f"{r['lpips']:.3f}", f"{r['gaussians']:,.0f}")
     return table
 
 
 def main() -> None:
-    cmd = config_file.cli(ReconCommand, __doc__)
-    results = {}
-    for path in track(cmd.checkpoints, description="evaluating checkpoints"):
-        config, pipeline, step = load_pipeline(path)
-        results[str(path)] = {"method": config.method_name, "step": step, **reconstruction_metrics(pipeline)}
-    cmd.out.parent.mkdir(parents=True, exist_ok=True)
-    cmd.out.write_text(json.dumps(results, indent=1) + "\n")
+    cfg = config_file.cli(ReconStage, __doc__)
+    results = recon(cfg, progress=lambda runs: track(runs, description="evaluating checkpoints"))
     Console().print(table_i(results))
 
 

@@ -7,34 +7,18 @@ Every field of the world can be overridden, e.g. `--dem jacksboro --sun.elevatio
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from pathlib import Path
-from typing import Annotated
-
 import tyro
 from rich.console import Console
 from rich.table import Table
 
-from reloc.world.config import PRESETS, WorldConfig
-from reloc.world.generate import generate_world
+from reloc.pipeline import SynthStage, synth
+from reloc.world.config import PRESETS
 
 
-@dataclass
-class SynthCommand:
-    out: Path
-    """Folder to write the world to (created; must not hold files yet)."""
-    world: Annotated[WorldConfig, tyro.conf.arg(name="")]
-    preset: tyro.conf.Suppress[str] = "custom"
-
-
-def main() -> None:
-    commands = {
-        name: (desc, SynthCommand(out=tyro.MISSING, world=cfg, preset=name)) for name, (desc, cfg) in PRESETS.items()
-    }
-    cmd = tyro.extras.overridable_config_cli(commands, description=__doc__)
-    manifest = generate_world(cmd.world, cmd.out, preset=cmd.preset)
+def show(manifest: dict, cfg: SynthStage, console: Console) -> None:
+    """The world's counts."""
     counts = manifest["counts"]
-    table = Table(title=f"{cmd.preset} world written to {cmd.out}")
+    table = Table(title=f"{cfg.preset} world written to {cfg.out}")
     table.add_column("what")
     table.add_column("value", justify="right")
     table.add_row("submaps", str(counts["submaps"]))
@@ -44,7 +28,15 @@ def main() -> None:
         table.add_row(f"queries: {kind}", f"{n} ({counts['queries_without_relevant_submap'][kind]} hard negatives)")
     table.add_row("terrain triangles", f"{manifest['terrain']['triangles']:,}")
     table.add_row("time", f"{manifest['timings_s']['total']:.1f} s")
-    Console().print(table)
+    console.print(table)
+
+
+def main() -> None:
+    commands = {
+        name: (desc, SynthStage(out=tyro.MISSING, world=cfg, preset=name)) for name, (desc, cfg) in PRESETS.items()
+    }
+    cfg = tyro.extras.overridable_config_cli(commands, description=__doc__)
+    show(synth(cfg), cfg, Console())
 
 
 if __name__ == "__main__":
