@@ -1,6 +1,6 @@
 """Test-session settings: CPU only, no torch.compile (nerfstudio's @torch_compile costs ~15 s per
-process on a CPU), deterministic seeds, the cores shared between pytest-xdist's workers, and the
-slowest files scheduled first."""
+process on a CPU), deterministic seeds, the cores shared between pytest-xdist's workers, the
+slowest files scheduled first, and the trainings several files use, run once per session."""
 
 import os
 
@@ -11,13 +11,26 @@ os.environ.setdefault("CUDA_VISIBLE_DEVICES", "")
 THREADS = max(1, (os.cpu_count() or 1) // int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")))
 os.environ.setdefault("OMP_NUM_THREADS", str(THREADS))
 
+import json  # noqa: E402
+import shutil  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
+from concurrent.futures import ThreadPoolExecutor  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
+from filelock import FileLock  # noqa: E402
+
+from reloc.pipeline import TrainStage, latest_run, ns_train_argv  # noqa: E402
+from reloc.presets import PROFILES  # noqa: E402
+
+TRAIN_SCHEDULE = PROFILES["cpu"].schedule.scaled(200)
+"""The tests' training schedule: the demo's CPU profile at 200 steps (the fewest at which every
+variant's learning assertion in test_training.py holds with a margin)."""
+SHARED_METHODS = ("regsplatfacto-photo", "regsplatfacto")
+"""The runs that several test files use (test_training.py, test_demo.py): trained once per session."""
 
 
 # Files in the order the workers should start them (the rest follow in collection order): the
@@ -54,3 +67,45 @@ def tiny_world(tmp_path_factory):
 def small_world(tmp_path_factory):
     """The `small` world (160x120), once per session: where `tiny`'s images are too small (SIFT)."""
     return _synth("small", tmp_path_factory)
+
+
+def train_runs(methods, world: Path, out: Path) -> dict[str, Path]:
+    """method → config.yml of a `TRAIN_SCHEDULE` run of each method on `world`/submap_001, under `out`.
+
+    Two at a time, one thread each: a run spends a fifth of its time importing nerfstudio on one
+    core, and two single-threaded runs finish ~1.7x sooner than the same two one after the other."""
+    env = dict(os.environ, TORCH_COMPILE_DISABLE="1", OMP_NUM_THREADS="1")
+
+    def train(method: str) -> subprocess.CompletedProcess:
+        argv = ns_train_argv(TrainStage(method, world / "submap_001", out, TRAIN_SCHEDULE))
+        return subprocess.run([str(Path(sys.executable).parent / "ns-train"), *argv], capture_output=True, text=True,
+                              env=env)
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        procs = dict(zip(methods, pool.map(train, methods)))
+    for method, proc in procs.items():
+        assert proc.returncode == 0, (method, proc.stdout[-3000:] + proc.stderr[-3000:])
+    return {m: latest_run(out, "submap_001", m) for m in methods}
+
+
+@pytest.fixture(scope="session")
+def shared_runs(tiny_world, tmp_path_factory, worker_id):
+    """`(world, {method: config.yml})`: `SHARED_METHODS` trained once per test session (whichever
+    xdist worker asks first trains; the others wait for it) on a copy of the tiny world with oracle
+    MVS priors (the world's exact depth and its normals) on submap_001. Read-only: a test that
+    writes next to a run (6DGS modules, new runs) works on a copy."""
+    from reloc.mvs.priors import write_exact_priors
+
+    root = tmp_path_factory.getbasetemp()
+    root = (root if worker_id == "master" else root.parent) / "shared_runs"  # the parent is the session's
+    root.mkdir(exist_ok=True)
+    done = root / "runs.json"
+    with FileLock(str(root / "lock")):
+        if not done.is_file():
+            for partial in ("world", "outputs"):  # of a worker that failed halfway
+                shutil.rmtree(root / partial, ignore_errors=True)
+            shutil.copytree(tiny_world, root / "world")
+            write_exact_priors(root / "world" / "submap_001")
+            runs = train_runs(SHARED_METHODS, root / "world", root / "outputs")
+            done.write_text(json.dumps({m: str(p) for m, p in runs.items()}))
+    return root / "world", {m: Path(p) for m, p in json.loads(done.read_text()).items()}

@@ -1,7 +1,7 @@
 """`--config FILE.yaml` (reloc/cli/config_file.py) and the project's configs/: a file reads as the
 options it names, the command line overrides it, bad files fail naming the file and the key, and
 every file in configs/ parses into its command, with the stage options reloc-demo derives from it
-accepted by ns-train's and reloc-eval's own parsers."""
+accepted by ns-train's own parser; the named profiles give the demo's settings."""
 
 from __future__ import annotations
 
@@ -11,10 +11,12 @@ import pytest
 import tyro
 
 from reloc.cli.config_file import ConfigFileError, cli, config_args
-from reloc.cli.demo import DemoCommand, eval_options, train_command
-from reloc.cli.eval import EvalCommand
+from reloc.cli.demo import DemoCommand, eval_config, train_stage
 from reloc.eval.localize import EvalConfig
+from reloc.pipeline import EvalStage as EvalCommand
+from reloc.pipeline import ns_train_argv
 from reloc.pose.sixdgs import SixDGSConfig
+from reloc.presets import PROFILES, Schedule
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 EVAL_REQUIRED = ["--map", "m", "--retrieval", "r.json", "--runs", "runs", "--out", "o"]
@@ -71,18 +73,63 @@ def _ns_train_config(args: list[str]):
 def test_demo_configs_give_commands_their_stages_accept(name, tmp_path):
     cmd = cli(DemoCommand, "", ["--config", str(CONFIGS / "demo" / name)])
     assert cmd != DemoCommand(), f"{name} changes nothing"
+    steps = cmd.settings().schedule.steps
     for method in cmd.methods:
-        trainer = _ns_train_config(train_command(cmd, method, tmp_path / "submap", tmp_path / "runs", "cpu"))
-        assert trainer.method_name == method and trainer.max_num_iterations == cmd.steps
+        trainer = _ns_train_config(ns_train_argv(train_stage(cmd, method, tmp_path / "submap", tmp_path / "runs", "cpu")))
+        assert trainer.method_name == method and trainer.max_num_iterations == steps
         model = trainer.pipeline.model
         assert trainer.pipeline.datamanager.dataparser.data == tmp_path / "submap"
-        if cmd.schedule == "scaled":
-            assert (model.chamfer_start, model.chamfer_end) == (cmd.steps // 10, 2 * cmd.steps // 5)
+        if cmd.profile == "cpu":
+            assert (model.chamfer_start, model.chamfer_end) == (steps // 10, 2 * steps // 5)
         else:  # the paper's ramp, 2k → 8k
             assert (model.chamfer_start, model.chamfer_end) == (2000, 8000)
-    sixdgs = tyro.cli(EvalCommand, args=[*EVAL_REQUIRED, *eval_options(cmd, "cpu")]).eval
-    assert sixdgs.top_k == cmd.top_k and sixdgs.train_missing and sixdgs.sixdgs_train.steps == cmd.sixdgs_steps
-    assert (sixdgs.sixdgs == SixDGSConfig()) == (cmd.sixdgs_size == "paper")
+    e = eval_config(cmd, "cpu")
+    assert e.top_k == cmd.top_k and e.train_missing and e.sixdgs_train.steps == cmd.settings().sixdgs_train.steps
+    assert (e.sixdgs == SixDGSConfig()) == (cmd.profile == "paper")
+
+
+# The demo's ns-train and reloc-eval options before the profiles existed (its `train_args(steps,
+# "scaled")` and `sixdgs_args(steps, "cpu")`): the `cpu` profile must train and evaluate exactly so.
+TRAINER = ["--vis", "tensorboard", "--max-num-iterations", "{steps}", "--steps-per-eval-image", "0",
+           "--steps-per-eval-all-images", "0", "--steps-per-eval-batch", "0"]
+SCALED = [*TRAINER, "--pipeline.model.num-downscales", "0", "--pipeline.model.warmup-length", "{fifth}",
+          "--pipeline.model.refine-every", "{refine}", "--pipeline.model.sh-degree-interval", "{fifth}",
+          "--pipeline.model.chamfer-start", "{tenth}", "--pipeline.model.chamfer-end", "{two_fifths}",
+          "--pipeline.model.num-random", "20000"]
+CPU_SIXDGS = ["--eval.sixdgs.width", "128", "--eval.sixdgs.rays.cells", "20", "--eval.sixdgs.rays.max-gaussians",
+              "800", "--eval.sixdgs.short-side", "192", "--eval.sixdgs-train.batch", "4"]
+
+
+@pytest.mark.parametrize("steps", [300, 200, 40, 7])
+def test_the_cpu_profile_is_the_demos_schedule_at_any_step_count(steps):
+    values = {"steps": steps, "fifth": steps // 5, "tenth": steps // 10, "refine": max(1, steps // 10), "two_fifths": 2 * steps // 5}
+    schedule = PROFILES["cpu"].at(steps).schedule
+    assert schedule.ns_train_args() == [a.format(**values) for a in SCALED]
+    assert PROFILES["cpu"].schedule.steps == 300 and PROFILES["cpu"].at().schedule == PROFILES["cpu"].schedule
+    # ns-train reads every field of the schedule into its model config.
+    model = _ns_train_config(["regsplatfacto", *schedule.ns_train_args()]).pipeline.model
+    for f in ("num_downscales", "warmup_length", "refine_every", "sh_degree_interval", "chamfer_start", "chamfer_end",
+              "num_random"):
+        assert getattr(model, f) == getattr(schedule, f), f
+
+
+def test_the_paper_profile_keeps_the_methods_own_schedule_and_6dgs():
+    paper = PROFILES["paper"]
+    assert paper.schedule == Schedule(steps=20000) and paper.schedule.scaled(1000) == Schedule(steps=1000)
+    assert paper.schedule.ns_train_args() == [a.format(steps=20000) for a in TRAINER]
+    trainer = _ns_train_config(["regsplatfacto", *paper.schedule.ns_train_args()])
+    assert trainer == _ns_train_config(["regsplatfacto", "--vis", "tensorboard", "--steps-per-eval-image", "0",
+                                        "--steps-per-eval-all-images", "0", "--steps-per-eval-batch", "0"])
+    assert paper.sixdgs == SixDGSConfig() and paper.at(sixdgs_steps=300).sixdgs_train.steps == 300
+    assert paper.sixdgs_train.steps == 1500  # the paper's
+
+
+def test_the_demos_6dgs_is_the_cpu_profiles():
+    cmd = DemoCommand(sixdgs_steps=10, top_k=2)
+    old = ["--eval.top-k", "2", "--eval.device", "cpu", "--eval.train-missing", "--eval.sixdgs-train.steps", "10",
+           *CPU_SIXDGS]
+    assert eval_config(cmd, "cpu") == tyro.cli(EvalCommand, args=[*EVAL_REQUIRED, *old]).eval
+    assert DemoCommand().settings().sixdgs_train.steps == 200  # the demo's default
 
 
 @pytest.mark.parametrize("name", sorted(p.name for p in (CONFIGS / "eval").glob("*.yaml")))

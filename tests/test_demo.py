@@ -1,6 +1,7 @@
-"""`reloc-demo` end to end on the tiny world with a CI-sized schedule: every stage runs through its
-real command, the evaluation covers exactly the queries that overlap the trained submap, and a rerun
-skips every stage that has its outputs."""
+"""`reloc-demo` end to end on the tiny world with a CI-sized schedule: the stages chain in one
+process (only training in a child process), the evaluation covers exactly the queries that overlap
+the trained submap, a rerun skips every stage that has its outputs, and a stage run in process
+writes what its command writes."""
 
 from __future__ import annotations
 
@@ -13,7 +14,12 @@ from pathlib import Path
 
 import pytest
 
-from reloc.cli.demo import DemoCommand, StageError, pick_submaps, run_demo, write_eval_queries
+from rich.console import Console
+
+from reloc.cli import demo
+from reloc.cli.config_file import cli
+from reloc.cli.demo import DemoCommand, pick_submaps, run_demo, write_eval_queries
+from reloc.pipeline import IndexStage, RetrieveStage, StageError, index, retrieve
 
 BIN = Path(sys.executable).parent
 ENV = dict(os.environ, TORCH_COMPILE_DISABLE="1", COLUMNS="200")
@@ -22,7 +28,7 @@ ENV = dict(os.environ, TORCH_COMPILE_DISABLE="1", COLUMNS="200")
 def test_pick_submaps_and_eval_subset(tmp_path):
     queries = tmp_path / "queries.json"
     rows = [{"name": "a", "relevant_submaps": ["s1"]}, {"name": "b", "relevant_submaps": ["s2", "s1"]},
-            {"name": "c", "relevant_submaps": ["s2"]}, {"name": "d", "relevant_submaps": []}]  # fmt: skip
+            {"name": "c", "relevant_submaps": ["s2"]}, {"name": "d", "relevant_submaps": []}]
     queries.write_text(json.dumps({"frame": "world", "queries": rows}))
     assert pick_submaps(queries) == ["s1"]  # 2 votes each: the tie goes to the first name
     assert pick_submaps(queries, 2) == ["s1", "s2"]
@@ -41,26 +47,60 @@ def test_unknown_method_fails_before_any_stage(tmp_path):
     assert not out.exists()
 
 
-def test_demo_end_to_end(tiny_world, tmp_path):
+@pytest.mark.timeout(1200)  # ~300 s idle, the shared trainings included when this worker runs them
+def test_demo_end_to_end(shared_runs, tiny_world, tmp_path, monkeypatch, capsys):
+    """The photometric run is the session's (copied in, so its training is skipped); the full method
+    trains here, on the MVS priors the demo's own `mvs` stage writes, so every stage chains."""
     world = tmp_path / "world"
-    shutil.copytree(tiny_world, world)
+    shutil.copytree(tiny_world, world)  # no MVS priors yet
     out = tmp_path / "demo"
-    cmd = [str(BIN / "reloc-demo"), "--out", str(out), "--world", str(world), "--submaps", "submap_001",
-           "--steps", "40", "--sixdgs-steps", "10", "--panels", "1"]  # fmt: skip
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=ENV)
-    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
-    record = json.loads((out / "demo.json").read_text())
-    assert record["submaps"] == ["submap_001"]
-    assert {"mvs", "recon", "index", "retrieve", "eval", "train regsplatfacto submap_001",
-            "train regsplatfacto-photo submap_001"} <= set(record["stage_seconds"])  # fmt: skip
+    photo = shared_runs[1]["regsplatfacto-photo"].parent
+    shutil.copytree(photo, out / "runs" / "submap_001" / "regsplatfacto-photo" / photo.name)
+    args = ["--out", str(out), "--world", str(world), "--submaps", "submap_001", "--steps", "20",
+            "--sixdgs-steps", "10", "--panels", "1"]
+    record = run_demo(cli(DemoCommand, "", args), Console())
+    assert record["submaps"] == ["submap_001"] and record["steps"] == 20
+    assert set(record["stage_seconds"]) == {"validate", "mvs", "train regsplatfacto submap_001", "recon", "index",
+                                            "retrieve", "eval"}
+    assert (world / "submap_001" / "mvs").is_dir()
+    (trained,) = (out / "runs" / "submap_001" / "regsplatfacto").glob("*/nerfstudio_models/step-000000019.ckpt")
     all_queries = json.loads((world / "queries.json").read_text())["queries"]
     expected = [q["name"] for q in all_queries if "submap_001" in q["relevant_submaps"]]
     summary = json.loads((out / "eval" / "summary.json").read_text())
     assert summary["queries"] == len(expected) == record["eval_queries"] > 0
     assert set(summary["recall"]) == {"regsplatfacto", "regsplatfacto-photo"}
     assert [r["method"] for r in summary["table_i"]] == ["regsplatfacto-photo", "regsplatfacto"]
-    assert (out / "eval" / "report.md").is_file() and (world / "submap_001" / "mvs").is_dir()
-    # A rerun resumes: every stage with outputs is skipped; only validation and the (resuming) evaluation run.
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=ENV)
-    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
+    assert (out / "eval" / "report.md").is_file()
+    # A rerun, through the command: every stage with outputs is skipped; only validation and the
+    # (resuming) evaluation run, and the recall table is printed.
+    capsys.readouterr()
+    monkeypatch.setenv("COLUMNS", "200")
+    monkeypatch.setattr(sys, "argv", ["reloc-demo", *args])
+    demo.main()
+    printed = capsys.readouterr().out
     assert set(json.loads((out / "demo.json").read_text())["stage_seconds"]) == {"validate", "eval"}
+    assert f"{len(expected)} queries, top-3 retrieved submaps" in printed and "train regsplatfacto submap_001" in printed
+    assert json.loads((out / "eval" / "summary.json").read_text())["recall"] == summary["recall"]
+
+
+def test_stages_in_process_write_what_their_commands_write(tiny_world, tmp_path):
+    """`index` and `retrieve` called after each other in one process give the files that
+    `reloc-index` and `reloc-retrieve`, each in a fresh process, give (timings aside)."""
+    cli_index, cli_ret = tmp_path / "cli_index", tmp_path / "cli.json"
+    for argv in (["reloc-index", "--map", str(tiny_world), "--descriptor", "gist", "--out", str(cli_index)],
+                 ["reloc-retrieve", "--map", str(tiny_world), "--queries", str(tiny_world / "queries.json"),
+                  "--index", str(cli_index), "--out", str(cli_ret)]):
+        proc = subprocess.run([str(BIN / argv[0]), *argv[1:]], capture_output=True, text=True, env=ENV)
+        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    out, meta = index(IndexStage(tiny_world, "gist", out=tmp_path / "index"))
+    got = retrieve(RetrieveStage(tiny_world, tiny_world / "queries.json", tmp_path / "retrieval.json", index=out))
+
+    def untimed(value):
+        if isinstance(value, dict):
+            return {k: untimed(v) for k, v in value.items() if k not in ("ms", "ms_per_query", "build_seconds", "index")}
+        return [untimed(v) for v in value] if isinstance(value, list) else value
+
+    assert (out / "ids.json").read_text() == (cli_index / "ids.json").read_text()
+    assert untimed(meta) == untimed(json.loads((cli_index / "meta.json").read_text()))
+    assert untimed(got) == untimed(json.loads(cli_ret.read_text())) and len(got["queries"]) > 0
+    assert json.loads((tmp_path / "retrieval.json").read_text()) == got

@@ -1,5 +1,5 @@
-"""Every regsplatfacto variant trains through `ns-train` on a CPU and learns; the checkpoints work with
-`ns-export`, `ns-viewer` and `reloc-recon`.
+"""Every regsplatfacto variant trains through `ns-train` on a CPU (the demo's CPU profile at 200
+steps: tests/conftest.py) and learns; the checkpoints work with `ns-export`, `ns-viewer` and `reloc-recon`.
 
 The MVS-supervised variants get oracle priors (the synthetic world's exact depth and its normals),
 so this tests the training machinery, not an MVS backend.
@@ -16,7 +16,6 @@ import subprocess
 import sys
 import time
 import urllib.request
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -30,48 +29,31 @@ from reloc.checkpoints import load_pipeline
 from reloc.eval.localize import METHODS
 from reloc.eval.recon import reconstruction_metrics
 from reloc.mvs.priors import write_exact_priors
+from tests.conftest import TRAIN_SCHEDULE, train_runs
 
 BIN = Path(sys.executable).parent
 ENV = dict(os.environ, TORCH_COMPILE_DISABLE="1", COLUMNS="200")
-SHORT = [  # a CI-sized schedule: 200 steps at full resolution, refinement and Chamfer ramp scaled down
-    "--max-num-iterations", "200", "--steps-per-eval-image", "0", "--steps-per-eval-all-images", "0",
-    "--steps-per-eval-batch", "0", "--vis", "tensorboard",
-    "--pipeline.model.num-downscales", "0", "--pipeline.model.warmup-length", "50",
-    "--pipeline.model.refine-every", "25", "--pipeline.model.sh-degree-interval", "50",
-    "--pipeline.model.chamfer-start", "20", "--pipeline.model.chamfer-end", "80",
-    "--pipeline.model.num-random", "20000",
-]  # fmt: skip
 RANDOM_INIT = {"regsplatfacto-photo", "regsplatfacto-mvsa"}
 
 
-# Six trainings make this module's fixture: it may take longer than the suite's per-test limit.
+# Four trainings (and the session's shared two, when this worker trains them) make this module's
+# fixture, ~430 s on an idle 2-core machine.
 pytestmark = pytest.mark.timeout(1800)
 
 
 @pytest.fixture(scope="module")
-def runs(tiny_world, tmp_path_factory):
-    """method → config.yml of a short training run of each variant on the tiny world's submap_001.
+def world(shared_runs):
+    """The tiny world the runs trained on (oracle MVS priors on submap_001)."""
+    return shared_runs[0]
 
-    Two at a time, one thread each: a run spends a fifth of its time importing nerfstudio on one
-    core, and two single-threaded runs finish ~1.7x sooner than the same two one after the other."""
-    root = tmp_path_factory.mktemp("training")
-    world = root / "world"
-    shutil.copytree(tiny_world, world)
-    write_exact_priors(world / "submap_001")
 
-    def train(method: str) -> subprocess.CompletedProcess:
-        return subprocess.run([str(BIN / "ns-train"), method, "--output-dir", str(root / "outputs"), *SHORT,
-                               "metric-submap", "--data", str(world / "submap_001")],
-                              capture_output=True, text=True, env=dict(ENV, OMP_NUM_THREADS="1"))  # fmt: skip
-
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        procs = dict(zip(VARIANTS, pool.map(train, VARIANTS)))
-    out = {}
-    for method, proc in procs.items():
-        assert proc.returncode == 0, (method, proc.stdout[-3000:] + proc.stderr[-3000:])
-        (config,) = (root / "outputs" / "submap_001" / method).glob("*/config.yml")
-        out[method] = config
-    return out
+@pytest.fixture(scope="module")
+def runs(shared_runs, tmp_path_factory):
+    """method → config.yml of a `TRAIN_SCHEDULE` run of each variant on the tiny world's submap_001:
+    the session's shared runs and the other variants, trained here."""
+    world, shared = shared_runs
+    others = [m for m in VARIANTS if m not in shared]
+    return {**shared, **train_runs(others, world, tmp_path_factory.mktemp("training") / "outputs")}
 
 
 @pytest.fixture(scope="module")
@@ -80,7 +62,7 @@ def metrics(runs):
     out = {}
     for method, config_path in runs.items():
         config, pipeline, step = load_pipeline(config_path)
-        assert step == 199
+        assert step == TRAIN_SCHEDULE.steps - 1
         torch.manual_seed(42)
         fresh = config.pipeline.setup(device="cpu", test_mode="val")
         fresh.eval()
@@ -166,13 +148,13 @@ def test_metric_frame_scale_and_backend(runs):
     assert "gsplat.cuda._backend" not in sys.modules
 
 
-def test_export_is_in_the_metric_frame(runs, tmp_path, tiny_world):
+def test_export_is_in_the_metric_frame(runs, tmp_path, world):
     proc = subprocess.run([str(BIN / "ns-export"), "gaussian-splat", "--load-config", str(runs["regsplatfacto"]),
                            "--output-dir", str(tmp_path)], capture_output=True, text=True, env=ENV)  # fmt: skip
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     vertex = PlyData.read(str(tmp_path / "splat.ply"))["vertex"]
     xyz = np.stack([vertex["x"], vertex["y"], vertex["z"]], -1)
-    lidar, _ = read_points_ply(tiny_world / "submap_001" / "lidar.ply")
+    lidar, _ = read_points_ply(world / "submap_001" / "lidar.ply")
     lo, hi = lidar.min(0) - 2.0, lidar.max(0) + 2.0
     assert len(xyz) > 1000
     assert np.mean(np.all((xyz >= lo) & (xyz <= hi), axis=1)) > 0.95
@@ -215,14 +197,13 @@ def test_recon_command(runs, tmp_path):
     assert "Table I" in proc.stdout and "3DGS + MVSA + LiDAR + Chamfer (ours)" in proc.stdout
 
 
-def test_render_at_a_pose_is_the_keyframe_render(runs):
+def test_render_at_a_pose_is_the_keyframe_render(runs, world):
     """`TrainedSubmap.render` from a keyframe's OpenCV pose and intrinsics reproduces the
     model's own render of that keyframe camera (the GL/CV and intrinsics plumbing of the panels)."""
     from splatmap.camera import c2w_cv_from_gl
     from reloc.eval.localize import EvalConfig, TrainedSubmap
     from splatmap.mapdata import SubmapEntry
 
-    world = runs["regsplatfacto"].parents[4] / "world"
     sm = TrainedSubmap(runs["regsplatfacto"], SubmapEntry("submap_001", world / "submap_001", np.eye(4)), EvalConfig())
     cam = sm.pipeline.datamanager.train_dataset.cameras[2:3]
     with torch.no_grad():
@@ -245,12 +226,13 @@ def test_render_at_a_pose_is_the_keyframe_render(runs):
     assert not ref.depth.flags.writeable and not ref.image.flags.writeable
 
 
-def test_reloc_eval_end_to_end(runs, metrics, tmp_path):
+def test_reloc_eval_end_to_end(runs, metrics, world, tmp_path):
     """index → retrieve → reloc-eval (6DGS trained on the fly, both modes, refined, and PnP) over two
     variants on the tiny world: every output (with Table I from reloc-recon's metrics, and the
     qualitative panels), a consistent summary, and a rerun that resumes."""
-    outputs = runs["regsplatfacto"].parents[3]
-    world = outputs.parent / "world"
+    shared = runs["regsplatfacto"].parents[3]
+    outputs = tmp_path / "outputs"  # the 6DGS modules are written next to the runs: a copy of the shared ones
+    shutil.copytree(shared, outputs)
     recon = tmp_path / "recon.json"
     recon.write_text(json.dumps({str(runs[m]): {"method": m, **metrics[m][1]} for m in ("regsplatfacto", "regsplatfacto-photo")}))
     ret = tmp_path / "retrieval.json"
@@ -282,7 +264,8 @@ def test_reloc_eval_end_to_end(runs, metrics, tmp_path):
         for m in methods.values():
             assert set(m) == {"10m_15deg", "2m_10deg"} and all(0.0 <= v <= 1.0 for v in m.values())
             assert m["2m_10deg"] <= m["10m_15deg"]
-    assert (runs["regsplatfacto"].parent / "sixdgs" / "effnet_lite0.pt").is_file()  # saved next to the checkpoint
+    run = outputs / runs["regsplatfacto"].relative_to(shared)
+    assert (run.parent / "sixdgs" / "effnet_lite0.pt").is_file()  # saved next to the checkpoint
     assert [r["method"] for r in summary["table_i"]] == ["regsplatfacto-photo", "regsplatfacto"]  # the paper's order
     assert summary["table_i"][1]["chamfer"] == pytest.approx(metrics["regsplatfacto"][1]["chamfer"])
     for variant in ("regsplatfacto", "regsplatfacto-photo"):

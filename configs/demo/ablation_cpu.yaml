@@ -1,9 +1,10 @@
 # reloc-demo --config configs/demo/ablation_cpu.yaml
 #
 # Table I on the CPU: all six regsplatfacto variants (the paper's ablation rows) trained on the
-# `small` world's best-covered submap with the demo's CPU-sized schedule, then Table I, retrieval
-# and the pose evaluation of every variant (6DGS both modes, PnP). Everything else as `make demo`.
+# `small` world's best-covered submap with the demo's `cpu` profile (reloc/presets.py), then Table I,
+# retrieval and the pose evaluation of every variant (6DGS both modes, PnP). Everything else as `make demo`.
 out: outputs/ablation_cpu
+profile: cpu
 methods:
   - regsplatfacto-photo
   - regsplatfacto-lidar
