@@ -1,5 +1,5 @@
 """How much margin the learning assertions of `tests/test_training.py` have: trains every variant
-with that test's schedule (`SHORT`, imported from the test so the two never drift) on a `tiny`
+with that test's schedule (`TRAIN_SCHEDULE`, imported from tests/conftest.py so the two never drift) on a `tiny`
 world's `submap_001`, two runs at a time, and prints the held-out PSNR and Chamfer of the untrained
 start and of the trained model, with the Gaussian count.
 
@@ -9,7 +9,6 @@ start and of the trained model, with the Gaussian count.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import os
 import shutil
@@ -30,11 +29,9 @@ from reloc.mvs.priors import write_exact_priors
 
 
 def _test_schedule() -> list[str]:
-    path = Path(__file__).resolve().parents[1] / "tests" / "test_training.py"
-    spec = importlib.util.spec_from_file_location("test_training", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.SHORT
+    from tests.conftest import TRAIN_SCHEDULE
+
+    return TRAIN_SCHEDULE.ns_train_args()
 
 
 def main() -> None:
