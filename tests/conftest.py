@@ -33,8 +33,10 @@ SHARED_METHODS = ("regsplatfacto-photo", "regsplatfacto")
 """The runs that several test files use (test_training.py, test_demo.py): trained once per session."""
 
 
-# Files in the order the workers should start them (the rest follow in collection order): the
-# training module alone is about half of the suite's CPU time, and `loadfile` keeps a file on one worker.
+# Files in the order the workers should start them (the rest follow in collection order): they hold
+# the trainings and the end-to-end runs, about half of the suite's CPU time, and `loadfile` keeps a
+# file on one worker. The two start on different workers, which then train at the same time: the
+# training module its own variants, the demo module the shared runs.
 SLOWEST_FIRST = ("test_training.py", "test_demo.py")
 
 

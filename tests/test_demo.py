@@ -1,7 +1,8 @@
-"""`reloc-demo` end to end on the tiny world with a CI-sized schedule: the stages chain in one
-process (only training in a child process), the evaluation covers exactly the queries that overlap
-the trained submap, a rerun skips every stage that has its outputs, and a stage run in process
-writes what its command writes."""
+"""The pipeline end to end on the tiny world with a CI-sized schedule. `reloc-demo`: the stages chain
+in one process (only training in a child process), the evaluation covers exactly the queries that
+overlap the trained submap, a rerun skips every stage that has its outputs. A stage run in process
+writes what its command writes. `reloc-index` → `reloc-retrieve` → `reloc-eval` as commands, on the
+session's shared runs."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from rich.console import Console
@@ -19,7 +21,8 @@ from rich.console import Console
 from reloc.cli import demo
 from reloc.cli.config_file import cli
 from reloc.cli.demo import DemoCommand, pick_submaps, run_demo, write_eval_queries
-from reloc.pipeline import IndexStage, RetrieveStage, StageError, index, retrieve
+from reloc.eval.localize import METHODS
+from reloc.pipeline import IndexStage, ReconStage, RetrieveStage, StageError, index, recon, retrieve
 
 BIN = Path(sys.executable).parent
 ENV = dict(os.environ, TORCH_COMPILE_DISABLE="1", COLUMNS="200")
@@ -104,3 +107,69 @@ def test_stages_in_process_write_what_their_commands_write(tiny_world, tmp_path)
     assert untimed(meta) == untimed(json.loads((cli_index / "meta.json").read_text()))
     assert untimed(got) == untimed(json.loads(cli_ret.read_text())) and len(got["queries"]) > 0
     assert json.loads((tmp_path / "retrieval.json").read_text()) == got
+
+
+@pytest.mark.timeout(1500)  # ~280 s idle, ~420 s when this worker trains the shared runs
+def test_reloc_eval_end_to_end(shared_runs, tmp_path):
+    """index → retrieve → reloc-eval (6DGS trained on the fly, both modes, refined, and PnP) over two
+    variants on the tiny world: every output (with Table I from reloc-recon's metrics, and the
+    qualitative panels), a consistent summary, and a rerun that resumes."""
+    world, runs = shared_runs
+    shared = runs["regsplatfacto"].parents[3]
+    outputs = tmp_path / "outputs"  # the 6DGS modules are written next to the runs: a copy of the shared ones
+    shutil.copytree(shared, outputs)
+    recon_results = recon(ReconStage([runs["regsplatfacto"], runs["regsplatfacto-photo"]], tmp_path / "recon.json"))
+    recon_file = tmp_path / "recon.json"
+    ret = tmp_path / "retrieval.json"
+    for cmd in (["reloc-index", "--map", str(world), "--descriptor", "gist", "--out", str(tmp_path / "index")],
+                ["reloc-retrieve", "--map", str(world), "--queries", str(world / "queries.json"), "--index",
+                 str(tmp_path / "index"), "--out", str(ret)]):
+        proc = subprocess.run([str(BIN / cmd[0]), *cmd[1:]], capture_output=True, text=True, env=ENV)
+        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    out = tmp_path / "eval"
+    cmd = [str(BIN / "reloc-eval"), "--map", str(world), "--retrieval", str(ret), "--runs", str(outputs),
+           "--out", str(out), "--variants", "regsplatfacto", "regsplatfacto-photo", "--eval.top-k", "2",
+           "--eval.train-missing", "--eval.sixdgs.short-side", "128", "--eval.sixdgs.width", "64",
+           "--eval.sixdgs.rays.cells", "12", "--eval.sixdgs.rays.max-gaussians", "200",
+           "--eval.sixdgs-train.steps", "10", "--recon", str(recon_file), "--panels", "2",
+           "--eval.methods", *METHODS]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=ENV)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    for name in ("summary.json", "per_query.csv", "report.md", "pose_errors_per_rank.png", "results.jsonl",
+                 "table_i.png", "psnr_vs_chamfer.png"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    n_queries = len(json.loads((world / "queries.json").read_text())["queries"])
+    lines = (out / "results.jsonl").read_text().splitlines()
+    assert len(lines) == 2 * len(METHODS) * n_queries  # variants x methods x queries
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["recall"]) == {"regsplatfacto", "regsplatfacto-photo"}
+    for methods in summary["recall"].values():
+        assert set(methods) == set(METHODS)
+        assert set(METHODS) == {"6dgs-improved", "6dgs-paper", "pnp", "6dgs-improved-refined", "pnp-refined"}
+        for m in methods.values():
+            assert set(m) == {"10m_15deg", "2m_10deg"} and all(0.0 <= v <= 1.0 for v in m.values())
+            assert m["2m_10deg"] <= m["10m_15deg"]
+    run = outputs / runs["regsplatfacto"].relative_to(shared)
+    assert (run.parent / "sixdgs" / "effnet_lite0.pt").is_file()  # saved next to the checkpoint
+    assert [r["method"] for r in summary["table_i"]] == ["regsplatfacto-photo", "regsplatfacto"]  # the paper's order
+    assert summary["table_i"][1]["chamfer"] == pytest.approx(recon_results[str(runs["regsplatfacto"])]["chamfer"])
+    for variant in ("regsplatfacto", "regsplatfacto-photo"):
+        for method in METHODS:
+            (panel,) = summary["panels"][variant][method]
+            assert (out / "panels" / panel).stat().st_size > 0 and f"panels/{panel}" in (out / "report.md").read_text()
+    ok = [c for line in lines for c in json.loads(line)["candidates"] if c["ok"]]
+    assert ok and all(np.array(c["c2w_cv"]).shape == (4, 4) for c in ok)  # estimates are kept for the panels
+    # Refinement starts from its method's pose and keeps it exactly unless a round verified another.
+    records = {(r["variant"], r["method"], r["query"]): r for r in map(json.loads, lines)}
+    for (variant, method, query), r in records.items():
+        if not method.endswith("-refined"):
+            continue
+        coarse_rows = records[(variant, method.removesuffix("-refined"), query)]["candidates"]
+        for refined, coarse in zip(r["candidates"], coarse_rows):
+            assert refined["ok"] == coarse["ok"]
+            if refined["ok"] and not any(step["verified"] for step in refined["refine"]):
+                assert refined["c2w_cv"] == coarse["c2w_cv"] and refined["confidence"] == coarse["confidence"]
+    # A rerun finds every record and adds none.
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=ENV)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert len((out / "results.jsonl").read_text().splitlines()) == len(lines)

@@ -1,5 +1,6 @@
 """Every regsplatfacto variant trains through `ns-train` on a CPU (the demo's CPU profile at 200
-steps: tests/conftest.py) and learns; the checkpoints work with `ns-export`, `ns-viewer` and `reloc-recon`.
+steps: tests/conftest.py) and learns; the checkpoints work with `ns-export`, `ns-viewer`, `reloc-recon`
+and the pose side's renders (`reloc-eval` on these runs: tests/test_demo.py).
 
 The MVS-supervised variants get oracle priors (the synthetic world's exact depth and its normals),
 so this tests the training machinery, not an MVS backend.
@@ -26,34 +27,37 @@ from plyfile import PlyData
 from splatmap.ply import read_points_ply
 from regsplatfacto.method_configs import VARIANTS
 from reloc.checkpoints import load_pipeline
-from reloc.eval.localize import METHODS
 from reloc.eval.recon import reconstruction_metrics
 from reloc.mvs.priors import write_exact_priors
-from tests.conftest import TRAIN_SCHEDULE, train_runs
+from tests.conftest import SHARED_METHODS, TRAIN_SCHEDULE, train_runs
 
 BIN = Path(sys.executable).parent
 ENV = dict(os.environ, TORCH_COMPILE_DISABLE="1", COLUMNS="200")
 RANDOM_INIT = {"regsplatfacto-photo", "regsplatfacto-mvsa"}
 
 
-# Four trainings (and the session's shared two, when this worker trains them) make this module's
-# fixture, ~430 s on an idle 2-core machine.
+# Four trainings (and the session's shared two, when no other worker trained them) make this
+# module's fixture: ~430 s on an idle 2-core machine at most.
 pytestmark = pytest.mark.timeout(1800)
 
 
 @pytest.fixture(scope="module")
 def world(shared_runs):
-    """The tiny world the runs trained on (oracle MVS priors on submap_001)."""
+    """The tiny world the shared runs trained on (oracle MVS priors on submap_001)."""
     return shared_runs[0]
 
 
 @pytest.fixture(scope="module")
-def runs(shared_runs, tmp_path_factory):
-    """method → config.yml of a `TRAIN_SCHEDULE` run of each variant on the tiny world's submap_001:
-    the session's shared runs and the other variants, trained here."""
-    world, shared = shared_runs
-    others = [m for m in VARIANTS if m not in shared]
-    return {**shared, **train_runs(others, world, tmp_path_factory.mktemp("training") / "outputs")}
+def runs(tiny_world, tmp_path_factory, request):
+    """method → config.yml of a `TRAIN_SCHEDULE` run of each variant on the tiny world's submap_001
+    (oracle MVS priors): the variants only this module uses, trained here, then the session's
+    shared runs (which another worker may train meanwhile)."""
+    root = tmp_path_factory.mktemp("training")
+    shutil.copytree(tiny_world, root / "world")
+    write_exact_priors(root / "world" / "submap_001")
+    others = train_runs([m for m in VARIANTS if m not in SHARED_METHODS], root / "world", root / "outputs")
+    _, shared = request.getfixturevalue("shared_runs")
+    return {**shared, **others}
 
 
 @pytest.fixture(scope="module")
@@ -224,67 +228,3 @@ def test_render_at_a_pose_is_the_keyframe_render(runs, world):
     np.testing.assert_allclose(ref.depth, expected_depth, rtol=1e-5, atol=1e-5)
     assert sm.reference(Path(sm.pipeline.datamanager.train_dataset.image_filenames[2]).stem) is ref
     assert not ref.depth.flags.writeable and not ref.image.flags.writeable
-
-
-def test_reloc_eval_end_to_end(runs, metrics, world, tmp_path):
-    """index → retrieve → reloc-eval (6DGS trained on the fly, both modes, refined, and PnP) over two
-    variants on the tiny world: every output (with Table I from reloc-recon's metrics, and the
-    qualitative panels), a consistent summary, and a rerun that resumes."""
-    shared = runs["regsplatfacto"].parents[3]
-    outputs = tmp_path / "outputs"  # the 6DGS modules are written next to the runs: a copy of the shared ones
-    shutil.copytree(shared, outputs)
-    recon = tmp_path / "recon.json"
-    recon.write_text(json.dumps({str(runs[m]): {"method": m, **metrics[m][1]} for m in ("regsplatfacto", "regsplatfacto-photo")}))
-    ret = tmp_path / "retrieval.json"
-    for cmd in (["reloc-index", "--map", str(world), "--descriptor", "gist", "--out", str(tmp_path / "index")],
-                ["reloc-retrieve", "--map", str(world), "--queries", str(world / "queries.json"), "--index",
-                 str(tmp_path / "index"), "--out", str(ret)]):  # fmt: skip
-        proc = subprocess.run([str(BIN / cmd[0]), *cmd[1:]], capture_output=True, text=True, env=ENV)
-        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    out = tmp_path / "eval"
-    cmd = [str(BIN / "reloc-eval"), "--map", str(world), "--retrieval", str(ret), "--runs", str(outputs),
-           "--out", str(out), "--variants", "regsplatfacto", "regsplatfacto-photo", "--eval.top-k", "2",
-           "--eval.train-missing", "--eval.sixdgs.short-side", "128", "--eval.sixdgs.width", "64",
-           "--eval.sixdgs.rays.cells", "12", "--eval.sixdgs.rays.max-gaussians", "200",
-           "--eval.sixdgs-train.steps", "10", "--recon", str(recon), "--panels", "2",
-           "--eval.methods", *METHODS]  # fmt: skip
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=ENV)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    for name in ("summary.json", "per_query.csv", "report.md", "pose_errors_per_rank.png", "results.jsonl",
-                 "table_i.png", "psnr_vs_chamfer.png"):  # fmt: skip
-        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
-    n_queries = len(json.loads((world / "queries.json").read_text())["queries"])
-    lines = (out / "results.jsonl").read_text().splitlines()
-    assert len(lines) == 2 * len(METHODS) * n_queries  # variants x methods x queries
-    summary = json.loads((out / "summary.json").read_text())
-    assert set(summary["recall"]) == {"regsplatfacto", "regsplatfacto-photo"}
-    for methods in summary["recall"].values():
-        assert set(methods) == set(METHODS)
-        assert set(METHODS) == {"6dgs-improved", "6dgs-paper", "pnp", "6dgs-improved-refined", "pnp-refined"}
-        for m in methods.values():
-            assert set(m) == {"10m_15deg", "2m_10deg"} and all(0.0 <= v <= 1.0 for v in m.values())
-            assert m["2m_10deg"] <= m["10m_15deg"]
-    run = outputs / runs["regsplatfacto"].relative_to(shared)
-    assert (run.parent / "sixdgs" / "effnet_lite0.pt").is_file()  # saved next to the checkpoint
-    assert [r["method"] for r in summary["table_i"]] == ["regsplatfacto-photo", "regsplatfacto"]  # the paper's order
-    assert summary["table_i"][1]["chamfer"] == pytest.approx(metrics["regsplatfacto"][1]["chamfer"])
-    for variant in ("regsplatfacto", "regsplatfacto-photo"):
-        for method in METHODS:
-            (panel,) = summary["panels"][variant][method]
-            assert (out / "panels" / panel).stat().st_size > 0 and f"panels/{panel}" in (out / "report.md").read_text()
-    ok = [c for line in lines for c in json.loads(line)["candidates"] if c["ok"]]
-    assert ok and all(np.array(c["c2w_cv"]).shape == (4, 4) for c in ok)  # estimates are kept for the panels
-    # Refinement starts from its method's pose and keeps it exactly unless a round verified another.
-    records = {(r["variant"], r["method"], r["query"]): r for r in map(json.loads, lines)}
-    for (variant, method, query), r in records.items():
-        if not method.endswith("-refined"):
-            continue
-        coarse_rows = records[(variant, method.removesuffix("-refined"), query)]["candidates"]
-        for refined, coarse in zip(r["candidates"], coarse_rows):
-            assert refined["ok"] == coarse["ok"]
-            if refined["ok"] and not any(step["verified"] for step in refined["refine"]):
-                assert refined["c2w_cv"] == coarse["c2w_cv"] and refined["confidence"] == coarse["confidence"]
-    # A rerun finds every record and adds none.
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=ENV)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    assert len((out / "results.jsonl").read_text().splitlines()) == len(lines)
