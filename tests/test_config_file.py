@@ -13,7 +13,7 @@ import tyro
 from reloc.cli.config_file import ConfigFileError, cli, config_args
 from reloc.cli.demo import DemoCommand, eval_config, train_stage
 from reloc.eval.localize import EvalConfig
-from reloc.pipeline import EvalStage as EvalCommand
+from reloc.pipeline import EvalStage
 from reloc.pipeline import ns_train_argv
 from reloc.pose.sixdgs import SixDGSConfig
 from reloc.presets import PROFILES, Schedule
@@ -27,16 +27,16 @@ def test_a_file_reads_as_its_options_and_flags_override_it(tmp_path):
     path.write_text("variants: [regsplatfacto]\nrecon: null\npanels: 0\n"
                     "eval:\n  methods: [pnp, pnp-refined]\n  train_missing: true\n  top-k: 5\n"
                     "  refine: {rounds: 7}\n  sixdgs: {rays: {cells: 12}}\n")  # fmt: skip
-    cmd = cli(EvalCommand, "", ["--config", str(path), *EVAL_REQUIRED, "--eval.top-k", "2"])
+    cmd = cli(EvalStage, "", ["--config", str(path), *EVAL_REQUIRED, "--eval.top-k", "2"])
     assert cmd.variants == ["regsplatfacto"] and cmd.recon is None and cmd.panels == 0
     e = cmd.eval
     assert e.methods == ("pnp", "pnp-refined") and e.train_missing and e.top_k == 2  # the flag wins over the file
     assert e.refine.rounds == 7 and e.sixdgs.rays.cells == 12 and e.sixdgs.width == SixDGSConfig().width
     path.write_text("eval:\n  train_missing: false\n")
-    assert config_args(path, EvalCommand) == ["--eval.no-train-missing"]
+    assert config_args(path, EvalStage) == ["--eval.no-train-missing"]
     later = tmp_path / "later.yaml"
     later.write_text("panels: 9\n")
-    assert cli(EvalCommand, "", [*EVAL_REQUIRED, f"--config={path}", "--config", str(later)]).panels == 9
+    assert cli(EvalStage, "", [*EVAL_REQUIRED, f"--config={path}", "--config", str(later)]).panels == 9
 
 
 @pytest.mark.parametrize(
@@ -51,14 +51,14 @@ def test_bad_files_name_the_file_and_the_key(tmp_path, text, message):
     path = tmp_path / "bad.yaml"
     path.write_text(text)
     with pytest.raises(ConfigFileError, match=f"{path}: {message}"):
-        config_args(path, EvalCommand)
+        config_args(path, EvalStage)
     with pytest.raises(ConfigFileError, match="no such config file"):
-        config_args(tmp_path / "missing.yaml", EvalCommand)
+        config_args(tmp_path / "missing.yaml", EvalStage)
 
 
 def test_a_bad_file_on_the_command_line_exits_with_its_error(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_:
-        cli(EvalCommand, "", ["--config", str(tmp_path / "missing.yaml")])
+        cli(EvalStage, "", ["--config", str(tmp_path / "missing.yaml")])
     assert exit_.value.code == 2 and "missing.yaml: no such config file" in capsys.readouterr().err
 
 
@@ -128,11 +128,11 @@ def test_the_demos_6dgs_is_the_cpu_profiles():
     cmd = DemoCommand(sixdgs_steps=10, top_k=2)
     old = ["--eval.top-k", "2", "--eval.device", "cpu", "--eval.train-missing", "--eval.sixdgs-train.steps", "10",
            *CPU_SIXDGS]
-    assert eval_config(cmd, "cpu") == tyro.cli(EvalCommand, args=[*EVAL_REQUIRED, *old]).eval
+    assert eval_config(cmd, "cpu") == tyro.cli(EvalStage, args=[*EVAL_REQUIRED, *old]).eval
     assert DemoCommand().settings().sixdgs_train.steps == 200  # the demo's default
 
 
 @pytest.mark.parametrize("name", sorted(p.name for p in (CONFIGS / "eval").glob("*.yaml")))
 def test_eval_configs_parse(name):
-    cmd = cli(EvalCommand, "", ["--config", str(CONFIGS / "eval" / name), *EVAL_REQUIRED])
+    cmd = cli(EvalStage, "", ["--config", str(CONFIGS / "eval" / name), *EVAL_REQUIRED])
     assert cmd.eval != EvalConfig(), f"{name} changes nothing"

@@ -159,18 +159,17 @@ class Stages:
     def __init__(self, console: Console):
         self.console, self.timings = console, {}
 
-    def run(self, name: str, stage: Callable[[], object], done: Path | None = None, show: str = ""):
+    def run(self, name: str, stage: Callable[[], object], done: Path | None = None, show: str = "") -> None:
         """`stage()` unless `done` exists; `show`: what it does, printed before it runs."""
         if done is not None and done.exists():
             self.console.print(f"[dim]· {name}: {done} exists, skipped")
-            return None
+            return
         self.console.rule(f"[bold]{name}")
         if show:
             self.console.print(show, soft_wrap=True, highlight=False)
         start = time.perf_counter()
-        result = stage()
+        stage()
         self.timings[name] = round(time.perf_counter() - start, 1)
-        return result
 
 
 def run_demo(cmd: DemoCommand, console: Console) -> dict:
