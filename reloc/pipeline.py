@@ -54,6 +54,11 @@ class StageError(RuntimeError):
     pass
 
 
+def _write_json(path: Path, value) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(value, indent=1) + "\n")
+
+
 # --- world -----------------------------------------------------------------------------------------
 
 
@@ -185,7 +190,7 @@ def mvs(cfg: MVSStage, on_frame: Callable[[Path, str], None] = lambda submap, na
         report["accuracy"] = total["filtered"].summary()
         report["accuracy_unfiltered"] = total["unfiltered"].summary()
     if cfg.out:
-        cfg.out.write_text(json.dumps(report, indent=1) + "\n")
+        _write_json(cfg.out, report)
     return report
 
 
@@ -273,8 +278,7 @@ def recon(cfg: ReconStage, progress: Callable[[Iterable[Path]], Iterable[Path]] 
     for path in progress(cfg.checkpoints):
         config, pipeline, step = load_pipeline(path)
         results[str(path)] = {"method": config.method_name, "step": step, **reconstruction_metrics(pipeline)}
-    cfg.out.parent.mkdir(parents=True, exist_ok=True)
-    cfg.out.write_text(json.dumps(results, indent=1) + "\n")
+    _write_json(cfg.out, results)
     return results
 
 
@@ -356,8 +360,7 @@ def retrieve(cfg: RetrieveStage) -> dict:
     results = retrieve_queries(frames, descriptor, queries, cfg.top_frames, cfg.top_submaps)
     out = {**summarise(results, frames.meta["submaps"]), "descriptor": frames.meta["descriptor"], "index": str(folder),
            "map": str(cfg.map), "top_frames": cfg.top_frames, "top_submaps": cfg.top_submaps, "queries": results}
-    cfg.out.parent.mkdir(parents=True, exist_ok=True)
-    cfg.out.write_text(json.dumps(out, indent=1) + "\n")
+    _write_json(cfg.out, out)
     return out
 
 
