@@ -28,9 +28,14 @@ def untimed(value):
     return [untimed(v) for v in value] if isinstance(value, list) else value
 
 
-def _records(path: Path) -> dict:
+def _read(path: Path, folder: Path, out: Path) -> str:
+    """The text of `path`, with the paths under `folder` (the demo's world and runs) moved to `out`."""
+    return path.read_text().replace(str(folder), str(out))
+
+
+def _records(text: str) -> dict:
     """results.jsonl's records by (variant, method, query)."""
-    rows = [json.loads(line) for line in path.read_text().splitlines()]
+    rows = [json.loads(line) for line in text.splitlines()]
     return {(r["variant"], r["method"], r["query"]): untimed(r) for r in rows}
 
 
@@ -38,13 +43,10 @@ def compare(out: Path, baseline: Path) -> dict[str, bool]:
     """Output file → whether it equals the baseline's, timings aside (paths relative to the demo folder)."""
     same = {}
     for name in ("recon.json", "retrieval.json", "eval/summary.json"):
-        ours, theirs = json.loads((out / name).read_text()), json.loads((baseline / name).read_text())
-        if name == "recon.json":  # keyed by run path: compare by (submap, method)
-            ours, theirs = ({(r["submap"], r["method"]): untimed(r) for r in d.values()} for d in (ours, theirs))
-        elif name == "retrieval.json":  # the index and map paths differ
-            ours, theirs = ({k: v for k, v in untimed(d).items() if k not in ("index", "map")} for d in (ours, theirs))
+        ours, theirs = json.loads((out / name).read_text()), json.loads(_read(baseline / name, baseline, out))
         same[name] = untimed(ours) == untimed(theirs)
-    same["eval/results.jsonl"] = _records(out / "eval" / "results.jsonl") == _records(baseline / "eval" / "results.jsonl")
+    results = "eval/results.jsonl"
+    same[results] = _records((out / results).read_text()) == _records(_read(baseline / results, baseline, out))
     return same
 
 
