@@ -25,6 +25,8 @@ from reloc.eval.localize import METHODS
 from reloc.pipeline import IndexStage, ReconStage, RetrieveStage, StageError, index, recon, retrieve
 
 BIN = Path(sys.executable).parent
+TIMES = {"ms", "ms_per_query", "build_seconds", "describe_seconds", "created"}
+"""Keys of the retrieval files that hold times (of the run, not of its result)."""
 ENV = dict(os.environ, TORCH_COMPILE_DISABLE="1", COLUMNS="200")
 
 
@@ -53,20 +55,21 @@ def test_unknown_method_fails_before_any_stage(tmp_path):
 @pytest.mark.timeout(1200)  # ~300 s idle, the shared trainings included when this worker runs them
 def test_demo_end_to_end(shared_runs, tiny_world, tmp_path, monkeypatch, capsys):
     """The photometric run is the session's (copied in, so its training is skipped); the full method
-    trains here, on the MVS priors the demo's own `mvs` stage writes, so every stage chains."""
+    trains here, on the MVS priors the demo's own `mvs` stage writes, so every stage chains (40
+    steps: after 20, no Gaussian is opaque enough yet to cast 6DGS rays)."""
     world = tmp_path / "world"
     shutil.copytree(tiny_world, world)  # no MVS priors yet
     out = tmp_path / "demo"
     photo = shared_runs[1]["regsplatfacto-photo"].parent
     shutil.copytree(photo, out / "runs" / "submap_001" / "regsplatfacto-photo" / photo.name)
-    args = ["--out", str(out), "--world", str(world), "--submaps", "submap_001", "--steps", "20",
+    args = ["--out", str(out), "--world", str(world), "--submaps", "submap_001", "--steps", "40",
             "--sixdgs-steps", "10", "--panels", "1"]
     record = run_demo(cli(DemoCommand, "", args), Console())
-    assert record["submaps"] == ["submap_001"] and record["steps"] == 20
+    assert record["submaps"] == ["submap_001"] and record["steps"] == 40
     assert set(record["stage_seconds"]) == {"validate", "mvs", "train regsplatfacto submap_001", "recon", "index",
                                             "retrieve", "eval"}
     assert (world / "submap_001" / "mvs").is_dir()
-    (trained,) = (out / "runs" / "submap_001" / "regsplatfacto").glob("*/nerfstudio_models/step-000000019.ckpt")
+    (trained,) = (out / "runs" / "submap_001" / "regsplatfacto").glob("*/nerfstudio_models/step-000000039.ckpt")
     all_queries = json.loads((world / "queries.json").read_text())["queries"]
     expected = [q["name"] for q in all_queries if "submap_001" in q["relevant_submaps"]]
     summary = json.loads((out / "eval" / "summary.json").read_text())
@@ -100,7 +103,7 @@ def test_stages_in_process_write_what_their_commands_write(tiny_world, tmp_path)
 
     def untimed(value):
         if isinstance(value, dict):
-            return {k: untimed(v) for k, v in value.items() if k not in ("ms", "ms_per_query", "build_seconds", "index")}
+            return {k: untimed(v) for k, v in value.items() if k not in TIMES and k != "index"}
         return [untimed(v) for v in value] if isinstance(value, list) else value
 
     assert (out / "ids.json").read_text() == (cli_index / "ids.json").read_text()
