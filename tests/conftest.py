@@ -24,11 +24,15 @@ import torch  # noqa: E402
 from filelock import FileLock  # noqa: E402
 
 from reloc.pipeline import TrainStage, latest_run, ns_train_argv  # noqa: E402
-from reloc.presets import PROFILES  # noqa: E402
+from reloc.presets import Schedule  # noqa: E402
 
-TRAIN_SCHEDULE = PROFILES["cpu"].schedule.scaled(200)
-"""The tests' training schedule: the demo's CPU profile at 200 steps (the fewest at which every
-variant's learning assertion in test_training.py holds with a margin)."""
+TRAIN_SCHEDULE = Schedule(steps=200, num_downscales=0, warmup_length=50, refine_every=25, sh_degree_interval=50,
+                          chamfer_start=20, chamfer_end=80, num_random=20000)
+"""The tests' training schedule: the `cpu` profile's (full resolution, 20,000 random Gaussians, the
+Chamfer ramp over 10 %–40 % of the steps) with densification and SH growth every quarter of 200
+steps instead of every fifth. The profile itself scaled to 200 steps leaves the photometric
+variant's held-out PSNR below its start on the tiny world (22.57 → 21.43 dB, against 24.09 dB
+here), failing test_every_variant_learns; fewer steps leave too little margin (docs/benchmarks.md)."""
 SHARED_METHODS = ("regsplatfacto-photo", "regsplatfacto")
 """The runs that several test files use (test_training.py, test_demo.py): trained once per session."""
 

@@ -1,5 +1,5 @@
-"""Every regsplatfacto variant trains through `ns-train` on a CPU (the demo's CPU profile at 200
-steps: tests/conftest.py) and learns; the checkpoints work with `ns-export`, `ns-viewer`, `reloc-recon`
+"""Every regsplatfacto variant trains through `ns-train` on a CPU (200 steps of the `cpu` profile's
+shape: tests/conftest.py) and learns; the checkpoints work with `ns-export`, `ns-viewer`, `reloc-recon`
 and the pose side's renders (`reloc-eval` on these runs: tests/test_demo.py).
 
 The MVS-supervised variants get oracle priors (the synthetic world's exact depth and its normals),
