@@ -88,7 +88,7 @@ ProfileName = Literal["cpu", "paper"]
 PROFILES: dict[str, Profile] = {
     # The paper's schedule compressed to 300 steps at full resolution (its 2k→8k Chamfer ramp over
     # 20k steps, scaled), and a smaller 6DGS module: 20 Ellicell cells instead of 50 keep the demo's
-    # evaluation at ~2.7 min instead of ~5.7 min (docs/benchmarks.md compares the two).
+    # evaluation at ~2.7 min instead of ~5.7 min (docs/results.md compares the two).
     "cpu": Profile(
         Schedule(steps=300, num_downscales=0, warmup_length=60, refine_every=30, sh_degree_interval=60,
                  chamfer_start=30, chamfer_end=120, num_random=20000),

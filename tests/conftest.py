@@ -32,7 +32,7 @@ TRAIN_SCHEDULE = Schedule(steps=200, num_downscales=0, warmup_length=50, refine_
 Chamfer ramp over 10 %–40 % of the steps) with densification and SH growth every quarter of 200
 steps instead of every fifth. The profile itself scaled to 200 steps leaves the photometric
 variant's held-out PSNR below its start on the tiny world (22.57 → 21.43 dB, against 24.09 dB
-here), failing test_every_variant_learns; fewer steps leave too little margin (docs/benchmarks.md)."""
+here), failing test_every_variant_learns; fewer steps leave too little margin (docs/results.md)."""
 SHARED_METHODS = ("regsplatfacto-photo", "regsplatfacto")
 """The runs that several test files use (test_training.py, test_demo.py): trained once per session."""
 
