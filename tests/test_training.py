@@ -1,5 +1,6 @@
-"""Every regsplatfacto variant trains through `ns-train` on a CPU and learns; the checkpoints work with
-`ns-export`, `ns-viewer` and `reloc-recon`.
+"""Every regsplatfacto variant trains through `ns-train` on a CPU (200 steps of the `cpu` profile's
+shape: tests/conftest.py) and learns; the checkpoints work with `ns-export`, `ns-viewer`, `reloc-recon`
+and the pose side's renders (`reloc-eval` on these runs: tests/test_demo.py).
 
 The MVS-supervised variants get oracle priors (the synthetic world's exact depth and its normals),
 so this tests the training machinery, not an MVS backend.
@@ -16,7 +17,6 @@ import subprocess
 import sys
 import time
 import urllib.request
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -27,51 +27,37 @@ from plyfile import PlyData
 from splatmap.ply import read_points_ply
 from regsplatfacto.method_configs import VARIANTS
 from reloc.checkpoints import load_pipeline
-from reloc.eval.localize import METHODS
 from reloc.eval.recon import reconstruction_metrics
 from reloc.mvs.priors import write_exact_priors
+from tests.conftest import SHARED_METHODS, TRAIN_SCHEDULE, train_runs
 
 BIN = Path(sys.executable).parent
 ENV = dict(os.environ, TORCH_COMPILE_DISABLE="1", COLUMNS="200")
-SHORT = [  # a CI-sized schedule: 200 steps at full resolution, refinement and Chamfer ramp scaled down
-    "--max-num-iterations", "200", "--steps-per-eval-image", "0", "--steps-per-eval-all-images", "0",
-    "--steps-per-eval-batch", "0", "--vis", "tensorboard",
-    "--pipeline.model.num-downscales", "0", "--pipeline.model.warmup-length", "50",
-    "--pipeline.model.refine-every", "25", "--pipeline.model.sh-degree-interval", "50",
-    "--pipeline.model.chamfer-start", "20", "--pipeline.model.chamfer-end", "80",
-    "--pipeline.model.num-random", "20000",
-]  # fmt: skip
 RANDOM_INIT = {"regsplatfacto-photo", "regsplatfacto-mvsa"}
 
 
-# Six trainings make this module's fixture: it may take longer than the suite's per-test limit.
+# Four trainings (and the session's shared two, when no other worker trained them) make this
+# module's fixture: ~430 s on an idle 2-core machine at most.
 pytestmark = pytest.mark.timeout(1800)
 
 
 @pytest.fixture(scope="module")
-def runs(tiny_world, tmp_path_factory):
-    """method → config.yml of a short training run of each variant on the tiny world's submap_001.
+def world(shared_runs):
+    """The tiny world the shared runs trained on (oracle MVS priors on submap_001)."""
+    return shared_runs[0]
 
-    Two at a time, one thread each: a run spends a fifth of its time importing nerfstudio on one
-    core, and two single-threaded runs finish ~1.7x sooner than the same two one after the other."""
+
+@pytest.fixture(scope="module")
+def runs(tiny_world, tmp_path_factory, request):
+    """method → config.yml of a `TRAIN_SCHEDULE` run of each variant on the tiny world's submap_001
+    (oracle MVS priors): the variants only this module uses, trained here, then the session's
+    shared runs (which another worker may train meanwhile)."""
     root = tmp_path_factory.mktemp("training")
-    world = root / "world"
-    shutil.copytree(tiny_world, world)
-    write_exact_priors(world / "submap_001")
-
-    def train(method: str) -> subprocess.CompletedProcess:
-        return subprocess.run([str(BIN / "ns-train"), method, "--output-dir", str(root / "outputs"), *SHORT,
-                               "metric-submap", "--data", str(world / "submap_001")],
-                              capture_output=True, text=True, env=dict(ENV, OMP_NUM_THREADS="1"))  # fmt: skip
-
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        procs = dict(zip(VARIANTS, pool.map(train, VARIANTS)))
-    out = {}
-    for method, proc in procs.items():
-        assert proc.returncode == 0, (method, proc.stdout[-3000:] + proc.stderr[-3000:])
-        (config,) = (root / "outputs" / "submap_001" / method).glob("*/config.yml")
-        out[method] = config
-    return out
+    shutil.copytree(tiny_world, root / "world")
+    write_exact_priors(root / "world" / "submap_001")
+    others = train_runs([m for m in VARIANTS if m not in SHARED_METHODS], root / "world", root / "outputs")
+    _, shared = request.getfixturevalue("shared_runs")
+    return {**shared, **others}
 
 
 @pytest.fixture(scope="module")
@@ -80,7 +66,7 @@ def metrics(runs):
     out = {}
     for method, config_path in runs.items():
         config, pipeline, step = load_pipeline(config_path)
-        assert step == 199
+        assert step == TRAIN_SCHEDULE.steps - 1
         torch.manual_seed(42)
         fresh = config.pipeline.setup(device="cpu", test_mode="val")
         fresh.eval()
@@ -166,13 +152,13 @@ def test_metric_frame_scale_and_backend(runs):
     assert "gsplat.cuda._backend" not in sys.modules
 
 
-def test_export_is_in_the_metric_frame(runs, tmp_path, tiny_world):
+def test_export_is_in_the_metric_frame(runs, tmp_path, world):
     proc = subprocess.run([str(BIN / "ns-export"), "gaussian-splat", "--load-config", str(runs["regsplatfacto"]),
                            "--output-dir", str(tmp_path)], capture_output=True, text=True, env=ENV)  # fmt: skip
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     vertex = PlyData.read(str(tmp_path / "splat.ply"))["vertex"]
     xyz = np.stack([vertex["x"], vertex["y"], vertex["z"]], -1)
-    lidar, _ = read_points_ply(tiny_world / "submap_001" / "lidar.ply")
+    lidar, _ = read_points_ply(world / "submap_001" / "lidar.ply")
     lo, hi = lidar.min(0) - 2.0, lidar.max(0) + 2.0
     assert len(xyz) > 1000
     assert np.mean(np.all((xyz >= lo) & (xyz <= hi), axis=1)) > 0.95
@@ -215,14 +201,13 @@ def test_recon_command(runs, tmp_path):
     assert "Table I" in proc.stdout and "3DGS + MVSA + LiDAR + Chamfer (ours)" in proc.stdout
 
 
-def test_render_at_a_pose_is_the_keyframe_render(runs):
+def test_render_at_a_pose_is_the_keyframe_render(runs, world):
     """`TrainedSubmap.render` from a keyframe's OpenCV pose and intrinsics reproduces the
     model's own render of that keyframe camera (the GL/CV and intrinsics plumbing of the panels)."""
     from splatmap.camera import c2w_cv_from_gl
     from reloc.eval.localize import EvalConfig, TrainedSubmap
     from splatmap.mapdata import SubmapEntry
 
-    world = runs["regsplatfacto"].parents[4] / "world"
     sm = TrainedSubmap(runs["regsplatfacto"], SubmapEntry("submap_001", world / "submap_001", np.eye(4)), EvalConfig())
     cam = sm.pipeline.datamanager.train_dataset.cameras[2:3]
     with torch.no_grad():
@@ -243,65 +228,3 @@ def test_render_at_a_pose_is_the_keyframe_render(runs):
     np.testing.assert_allclose(ref.depth, expected_depth, rtol=1e-5, atol=1e-5)
     assert sm.reference(Path(sm.pipeline.datamanager.train_dataset.image_filenames[2]).stem) is ref
     assert not ref.depth.flags.writeable and not ref.image.flags.writeable
-
-
-def test_reloc_eval_end_to_end(runs, metrics, tmp_path):
-    """index → retrieve → reloc-eval (6DGS trained on the fly, both modes, refined, and PnP) over two
-    variants on the tiny world: every output (with Table I from reloc-recon's metrics, and the
-    qualitative panels), a consistent summary, and a rerun that resumes."""
-    outputs = runs["regsplatfacto"].parents[3]
-    world = outputs.parent / "world"
-    recon = tmp_path / "recon.json"
-    recon.write_text(json.dumps({str(runs[m]): {"method": m, **metrics[m][1]} for m in ("regsplatfacto", "regsplatfacto-photo")}))
-    ret = tmp_path / "retrieval.json"
-    for cmd in (["reloc-index", "--map", str(world), "--descriptor", "gist", "--out", str(tmp_path / "index")],
-                ["reloc-retrieve", "--map", str(world), "--queries", str(world / "queries.json"), "--index",
-                 str(tmp_path / "index"), "--out", str(ret)]):  # fmt: skip
-        proc = subprocess.run([str(BIN / cmd[0]), *cmd[1:]], capture_output=True, text=True, env=ENV)
-        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    out = tmp_path / "eval"
-    cmd = [str(BIN / "reloc-eval"), "--map", str(world), "--retrieval", str(ret), "--runs", str(outputs),
-           "--out", str(out), "--variants", "regsplatfacto", "regsplatfacto-photo", "--eval.top-k", "2",
-           "--eval.train-missing", "--eval.sixdgs.short-side", "128", "--eval.sixdgs.width", "64",
-           "--eval.sixdgs.rays.cells", "12", "--eval.sixdgs.rays.max-gaussians", "200",
-           "--eval.sixdgs-train.steps", "10", "--recon", str(recon), "--panels", "2",
-           "--eval.methods", *METHODS]  # fmt: skip
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=ENV)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    for name in ("summary.json", "per_query.csv", "report.md", "pose_errors_per_rank.png", "results.jsonl",
-                 "table_i.png", "psnr_vs_chamfer.png"):  # fmt: skip
-        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
-    n_queries = len(json.loads((world / "queries.json").read_text())["queries"])
-    lines = (out / "results.jsonl").read_text().splitlines()
-    assert len(lines) == 2 * len(METHODS) * n_queries  # variants x methods x queries
-    summary = json.loads((out / "summary.json").read_text())
-    assert set(summary["recall"]) == {"regsplatfacto", "regsplatfacto-photo"}
-    for methods in summary["recall"].values():
-        assert set(methods) == set(METHODS)
-        assert set(METHODS) == {"6dgs-improved", "6dgs-paper", "pnp", "6dgs-improved-refined", "pnp-refined"}
-        for m in methods.values():
-            assert set(m) == {"10m_15deg", "2m_10deg"} and all(0.0 <= v <= 1.0 for v in m.values())
-            assert m["2m_10deg"] <= m["10m_15deg"]
-    assert (runs["regsplatfacto"].parent / "sixdgs" / "effnet_lite0.pt").is_file()  # saved next to the checkpoint
-    assert [r["method"] for r in summary["table_i"]] == ["regsplatfacto-photo", "regsplatfacto"]  # the paper's order
-    assert summary["table_i"][1]["chamfer"] == pytest.approx(metrics["regsplatfacto"][1]["chamfer"])
-    for variant in ("regsplatfacto", "regsplatfacto-photo"):
-        for method in METHODS:
-            (panel,) = summary["panels"][variant][method]
-            assert (out / "panels" / panel).stat().st_size > 0 and f"panels/{panel}" in (out / "report.md").read_text()
-    ok = [c for line in lines for c in json.loads(line)["candidates"] if c["ok"]]
-    assert ok and all(np.array(c["c2w_cv"]).shape == (4, 4) for c in ok)  # estimates are kept for the panels
-    # Refinement starts from its method's pose and keeps it exactly unless a round verified another.
-    records = {(r["variant"], r["method"], r["query"]): r for r in map(json.loads, lines)}
-    for (variant, method, query), r in records.items():
-        if not method.endswith("-refined"):
-            continue
-        coarse_rows = records[(variant, method.removesuffix("-refined"), query)]["candidates"]
-        for refined, coarse in zip(r["candidates"], coarse_rows):
-            assert refined["ok"] == coarse["ok"]
-            if refined["ok"] and not any(step["verified"] for step in refined["refine"]):
-                assert refined["c2w_cv"] == coarse["c2w_cv"] and refined["confidence"] == coarse["confidence"]
-    # A rerun finds every record and adds none.
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=ENV)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    assert len((out / "results.jsonl").read_text().splitlines()) == len(lines)
