@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.setup-done
 export TORCH_COMPILE_DISABLE := 1
 
-.PHONY: demo test setup
+.PHONY: demo test setup lint
 
 $(STAMP): pyproject.toml scripts/setup_env.sh
 	VENV=$(VENV) scripts/setup_env.sh
@@ -23,6 +23,11 @@ DEMO_ARGS ?=
 # also compares a run with an earlier one.
 demo: $(STAMP)
 	$(VENV)/bin/reloc-demo --out $(DEMO_OUT) $(DEMO_ARGS)
+
+# ruff, pinned in the dev extra: formatting and lint rules as configured in pyproject.toml.
+lint: $(STAMP)
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/ruff check .
 
 # pytest exits 5 when it collects nothing: that is a broken suite, not a pass.
 test: $(STAMP)

@@ -17,7 +17,16 @@ from rich.console import Console
 
 from reloc.cli import demo
 
-TIMING_KEYS = {"ms", "ms_per_query", "ms_per_candidate", "seconds", "seconds_per_frame", "build_seconds", "timings_s", "time_s"}
+TIMING_KEYS = {
+    "ms",
+    "ms_per_query",
+    "ms_per_candidate",
+    "seconds",
+    "seconds_per_frame",
+    "build_seconds",
+    "timings_s",
+    "time_s",
+}
 """Keys of the demo's outputs that hold timings (differ run to run)."""
 
 

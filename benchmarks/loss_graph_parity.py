@@ -31,7 +31,7 @@ def timing(device: str, steps: int = 200) -> dict:
     for name, cache in (("eager", GraphCache(enabled=False)), ("graph", GraphCache())):
         depth = args[0].detach().clone().requires_grad_(True)
 
-        def step():
+        def step(cache=cache, depth=depth):
             values = cache(terms, lambda *a: losses.geometric_losses(terms, lidar, *a), depth, *args[1:])
             sum(values).backward()
 
@@ -54,8 +54,10 @@ def main() -> None:
         raise SystemExit("loss_graph_parity needs a CUDA GPU (it times CUDA graphs)")
     result = {"device": torch.cuda.get_device_name(), "torch": torch.__version__, "timing_688x512": timing("cuda")}
     t = result["timing_688x512"]
-    print(f"{result['device']}, 688x512, MVS depth + normals + Chamfer, forward + backward: "
-          f"eager {t['eager_ms']:.2f} ms, graph {t['graph_ms']:.2f} ms per step")
+    print(
+        f"{result['device']}, 688x512, MVS depth + normals + Chamfer, forward + backward: "
+        f"eager {t['eager_ms']:.2f} ms, graph {t['graph_ms']:.2f} ms per step"
+    )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(result, f, indent=2)

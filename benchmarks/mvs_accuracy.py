@@ -20,11 +20,11 @@ from rich.console import Console
 from rich.table import Table
 
 from reloc.eval.depth import DepthErrors
-from splatmap.mapdata import load_map
 from reloc.mvs.consistency import ConsistencyConfig
 from reloc.mvs.fill import FillConfig
 from reloc.mvs.pipeline import MVSPipelineConfig, run_submap
 from reloc.mvs.planesweep import PlaneSweepBackend, PlaneSweepConfig
+from splatmap.mapdata import load_map
 
 STRICT = ConsistencyConfig(min_views=1, max_reprojection_px=0.5, max_relative_depth=0.02)
 TWO_VIEWS = ConsistencyConfig(min_views=2, max_reprojection_px=1.0, max_relative_depth=0.05)
@@ -50,7 +50,9 @@ def main() -> None:
     overrides = {k: ast.literal_eval(v) for k, v in (a.split("=", 1) for a in args.set)}
     config = PlaneSweepConfig(max_side=args.max_side, **overrides)
     backend = PlaneSweepBackend(config)
-    device = torch.cuda.get_device_name() if backend.device.type == "cuda" else f"CPU ({torch.get_num_threads()} threads)"
+    device = (
+        torch.cuda.get_device_name() if backend.device.type == "cuda" else f"CPU ({torch.get_num_threads()} threads)"
+    )
     rows = []
     for world in args.worlds:
         entries = [e for e in load_map(world) if not args.submaps or e.name in args.submaps]
@@ -63,8 +65,15 @@ def main() -> None:
                 if s["seconds_per_frame"] is not None:
                     seconds.append(s["seconds_per_frame"])
                 total = total + DepthErrors(**s["accuracy_sums"]["filtered"])
-            rows.append({"world": world.name, "setting": name, "submaps": len(entries),
-                         "seconds_per_frame": sum(seconds) / len(seconds) if seconds else None, **total.summary()})  # fmt: skip
+            rows.append(
+                {
+                    "world": world.name,
+                    "setting": name,
+                    "submaps": len(entries),
+                    "seconds_per_frame": sum(seconds) / len(seconds) if seconds else None,
+                    **total.summary(),
+                }
+            )
         # leave the default priors in place
         for e in entries:
             run_submap(e.path, backend, MVSPipelineConfig())
@@ -73,8 +82,16 @@ def main() -> None:
         table.add_column(col, justify="right")
     for r in rows:
         sec = f"{r['seconds_per_frame']:.2f}" if r["seconds_per_frame"] is not None else "cached"
-        table.add_row(r["world"], r["setting"], f"{r['abs_rel']:.4f}", f"{r['rmse_m']:.3f}", f"{r['delta1']:.3f}",
-                      f"{r['completeness']:.1%}", f"{r.get('normal_mean_angle_deg', float('nan')):.1f}", sec)  # fmt: skip
+        table.add_row(
+            r["world"],
+            r["setting"],
+            f"{r['abs_rel']:.4f}",
+            f"{r['rmse_m']:.3f}",
+            f"{r['delta1']:.3f}",
+            f"{r['completeness']:.1%}",
+            f"{r.get('normal_mean_angle_deg', float('nan')):.1f}",
+            sec,
+        )
     Console(width=150).print(table)
     if args.json:
         meta = {"device": device, "host": platform.node(), "planesweep": dataclasses.asdict(config), "rows": rows}

@@ -21,11 +21,11 @@ from PIL import Image
 from rich.console import Console
 from rich.table import Table
 
-from splatmap.submap import load_submap
-from splatmap.camera import c2w_cv_from_gl, rotation_angle_deg
-from splatmap.mapdata import load_map
 from reloc.pose.features import make_matcher
 from reloc.pose.pnp import PnPConfig, Reference, estimate_pose_pnp
+from splatmap.camera import c2w_cv_from_gl, rotation_angle_deg
+from splatmap.mapdata import load_map
+from splatmap.submap import load_submap
 
 
 def _matcher_kwargs(name: str, device: str) -> dict:
@@ -48,17 +48,27 @@ def evaluate(world: Path, name: str, device: str = "cpu") -> dict:
         refs = [_reference(kf) for kf in load_submap(folder).keyframes]
         for i in range(1, len(refs) - 1):
             t0 = time.perf_counter()
-            res = estimate_pose_pnp(refs[i].image, refs[i].K, [refs[i - 1], refs[i + 1]], PnPConfig(matcher=name), matcher)
+            res = estimate_pose_pnp(
+                refs[i].image, refs[i].K, [refs[i - 1], refs[i + 1]], PnPConfig(matcher=name), matcher
+            )
             ms.append(1e3 * (time.perf_counter() - t0))
             gt = refs[i].c2w_cv
             t_err.append(float(np.linalg.norm(res.c2w_cv[:3, 3] - gt[:3, 3])) if res.ok else float("inf"))
             r_err.append(float(rotation_angle_deg(res.c2w_cv[:3, :3], gt[:3, :3])) if res.ok else 180.0)
             inliers.append(res.diagnostics["inliers"])
     t, r = np.array(t_err), np.array(r_err)
-    return {"matcher": name, "n": len(t), "ok": float(np.mean(np.isfinite(t))), "median_t_m": float(np.median(t)),
-            "median_r_deg": float(np.median(r)), "recall_2m_10deg": float(np.mean((t < 2) & (r < 10))),
-            "recall_0.25m_2deg": float(np.mean((t < 0.25) & (r < 2))), "median_inliers": statistics.median(inliers),
-            "ms_median": statistics.median(ms), "device": kwargs.get("device", "cpu")}  # fmt: skip
+    return {
+        "matcher": name,
+        "n": len(t),
+        "ok": float(np.mean(np.isfinite(t))),
+        "median_t_m": float(np.median(t)),
+        "median_r_deg": float(np.median(r)),
+        "recall_2m_10deg": float(np.mean((t < 2) & (r < 10))),
+        "recall_0.25m_2deg": float(np.mean((t < 0.25) & (r < 2))),
+        "median_inliers": statistics.median(inliers),
+        "ms_median": statistics.median(ms),
+        "device": kwargs.get("device", "cpu"),
+    }
 
 
 def main() -> None:
@@ -73,9 +83,17 @@ def main() -> None:
     for col in ("matcher", "n", "ok", "median t (m)", "median R (°)", "R@2m,10°", "R@0.25m,2°", "inliers", "ms"):
         table.add_column(col, justify="right")
     for r in rows:
-        table.add_row(r["matcher"], str(r["n"]), f"{r['ok']:.2f}", f"{r['median_t_m']:.3f}", f"{r['median_r_deg']:.2f}",
-                      f"{r['recall_2m_10deg']:.2f}", f"{r['recall_0.25m_2deg']:.2f}", f"{r['median_inliers']:.0f}",
-                      f"{r['ms_median']:.0f}")  # fmt: skip
+        table.add_row(
+            r["matcher"],
+            str(r["n"]),
+            f"{r['ok']:.2f}",
+            f"{r['median_t_m']:.3f}",
+            f"{r['median_r_deg']:.2f}",
+            f"{r['recall_2m_10deg']:.2f}",
+            f"{r['recall_0.25m_2deg']:.2f}",
+            f"{r['median_inliers']:.0f}",
+            f"{r['ms_median']:.0f}",
+        )
     Console().print(table)
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))

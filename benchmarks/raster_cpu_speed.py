@@ -32,10 +32,20 @@ def time_case(scene_name: str, n: int, width: int, height: int, repeats: int) ->
 
     def step():
         out, alpha, meta = rasterization_torch(
-            params["means"], params["quats"], params["scales"], params["opacities"], params["colors"],
-            scene["viewmats"], scene["Ks"], width, height, sh_degree=scene["sh_degree"],
-            render_mode="RGB+ED", packed=False, absgrad=True,
-        )  # fmt: skip
+            params["means"],
+            params["quats"],
+            params["scales"],
+            params["opacities"],
+            params["colors"],
+            scene["viewmats"],
+            scene["Ks"],
+            width,
+            height,
+            sh_degree=scene["sh_degree"],
+            render_mode="RGB+ED",
+            packed=False,
+            absgrad=True,
+        )
         meta["means2d"].retain_grad()
         (out.square().mean() + alpha.mean()).backward()
         return out
@@ -46,10 +56,20 @@ def time_case(scene_name: str, n: int, width: int, height: int, repeats: int) ->
     for _ in range(repeats):
         t0 = time.perf_counter()
         out = rasterization_torch(
-            params["means"], params["quats"], params["scales"], params["opacities"], params["colors"],
-            scene["viewmats"], scene["Ks"], width, height, sh_degree=scene["sh_degree"],
-            render_mode="RGB+ED", packed=False, absgrad=True,
-        )[0]  # fmt: skip
+            params["means"],
+            params["quats"],
+            params["scales"],
+            params["opacities"],
+            params["colors"],
+            scene["viewmats"],
+            scene["Ks"],
+            width,
+            height,
+            sh_degree=scene["sh_degree"],
+            render_mode="RGB+ED",
+            packed=False,
+            absgrad=True,
+        )[0]
         t1 = time.perf_counter()
         (out.square().mean()).backward()
         t2 = time.perf_counter()
@@ -57,12 +77,28 @@ def time_case(scene_name: str, n: int, width: int, height: int, repeats: int) ->
         total.append(t2 - t0)
     with torch.no_grad():
         _, alpha, meta = rasterization_torch(
-            params["means"], params["quats"], params["scales"], params["opacities"], params["colors"],
-            scene["viewmats"], scene["Ks"], width, height, sh_degree=scene["sh_degree"], packed=False,
-        )  # fmt: skip
+            params["means"],
+            params["quats"],
+            params["scales"],
+            params["opacities"],
+            params["colors"],
+            scene["viewmats"],
+            scene["Ks"],
+            width,
+            height,
+            sh_degree=scene["sh_degree"],
+            packed=False,
+        )
     square_pairs = int(((2 * meta["radii"].float()) ** 2).sum())
-    return {"scene": scene_name, "gaussians": n, "width": width, "height": height, "square_pairs": square_pairs,
-            "fwd_ms": 1e3 * statistics.median(fwd), "fwd_bwd_ms": 1e3 * statistics.median(total)}  # fmt: skip
+    return {
+        "scene": scene_name,
+        "gaussians": n,
+        "width": width,
+        "height": height,
+        "square_pairs": square_pairs,
+        "fwd_ms": 1e3 * statistics.median(fwd),
+        "fwd_bwd_ms": 1e3 * statistics.median(total),
+    }
 
 
 def main() -> None:
@@ -73,12 +109,21 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     rows = [time_case(name, n, w, h, args.repeats) for name in SCENES for n, w, h in SIZES]
-    table = Table(title=f"torch rasterizer, {args.threads} threads, torch {torch.__version__}, {platform.processor() or platform.machine()}")
+    table = Table(
+        title=f"torch rasterizer, {args.threads} threads, torch {torch.__version__}, "
+        f"{platform.processor() or platform.machine()}"
+    )
     for col in ("scene", "gaussians", "image", "bounding-square pairs", "forward ms", "forward+backward ms"):
         table.add_column(col, justify="right")
     for r in rows:
-        table.add_row(r["scene"], f"{r['gaussians']:,}", f"{r['width']}x{r['height']}", f"{r['square_pairs']:,}",
-                      f"{r['fwd_ms']:.1f}", f"{r['fwd_bwd_ms']:.1f}")  # fmt: skip
+        table.add_row(
+            r["scene"],
+            f"{r['gaussians']:,}",
+            f"{r['width']}x{r['height']}",
+            f"{r['square_pairs']:,}",
+            f"{r['fwd_ms']:.1f}",
+            f"{r['fwd_bwd_ms']:.1f}",
+        )
     Console().print(table)
     if args.json:
         with open(args.json, "w") as f:

@@ -65,8 +65,16 @@ def main() -> None:
     Console(width=200).print(table)
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"device": torch.cuda.get_device_name(), "torch": torch.__version__,
-                       "gsplat": gsplat.__version__, "cases": rows}, f, indent=2)  # fmt: skip
+            json.dump(
+                {
+                    "device": torch.cuda.get_device_name(),
+                    "torch": torch.__version__,
+                    "gsplat": gsplat.__version__,
+                    "cases": rows,
+                },
+                f,
+                indent=2,
+            )
 
 
 if __name__ == "__main__":

@@ -19,11 +19,11 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from splatmap.camera import rigid, rotation_angle_deg
 from reloc.pose.features import make_matcher
 from reloc.pose.refine import RefineConfig, refine_pose
 from reloc.world.config import PRESETS
 from reloc.world.terrain_view import keyframe_in_world, terrain_renderer
+from splatmap.camera import rigid, rotation_angle_deg
 
 OFFSETS = ((0.25, 1.0), (0.5, 2.5), (1.0, 5.0), (2.0, 10.0), (4.0, 20.0))  # (metres, degrees)
 
@@ -62,13 +62,23 @@ def main() -> None:
                 for start in starts:
                     t0 = time.perf_counter()
                     res = refine_pose(query, K, start, render, matcher, RefineConfig())
-                    rows.append({"frame": int(frame), "offset_m": metres, "offset_deg": degrees, "matcher": name,
-                                 "refined": res.verified, "rounds": len(res.diagnostics["rounds"]),
-                                 "s": time.perf_counter() - t0,
-                                 "t_err_m": float(np.linalg.norm(res.c2w_cv[:3, 3] - gt[:3, 3])),
-                                 "r_err_deg": float(rotation_angle_deg(res.c2w_cv[:3, :3], gt[:3, :3]))})  # fmt: skip
-    table = Table(title=f"refinement against the ideal map ({args.world}, {w}x{h}, {len(frames)} keyframes x "
-                        f"{args.trials} starts)")  # fmt: skip
+                    rows.append(
+                        {
+                            "frame": int(frame),
+                            "offset_m": metres,
+                            "offset_deg": degrees,
+                            "matcher": name,
+                            "refined": res.verified,
+                            "rounds": len(res.diagnostics["rounds"]),
+                            "s": time.perf_counter() - t0,
+                            "t_err_m": float(np.linalg.norm(res.c2w_cv[:3, 3] - gt[:3, 3])),
+                            "r_err_deg": float(rotation_angle_deg(res.c2w_cv[:3, :3], gt[:3, :3])),
+                        }
+                    )
+    table = Table(
+        title=f"refinement against the ideal map ({args.world}, {w}x{h}, {len(frames)} keyframes x "
+        f"{args.trials} starts)"
+    )
     for col in ("matcher", "start offset", "verified", "median error (verified)", "max error (verified)", "s / query"):
         table.add_column(col, justify="right")
     summary = []
@@ -76,21 +86,33 @@ def main() -> None:
         for metres, degrees in OFFSETS:
             sel = [r for r in rows if r["matcher"] == name and r["offset_m"] == metres]
             ok = [r for r in sel if r["refined"]]
-            item = {"matcher": name, "offset_m": metres, "offset_deg": degrees, "n": len(sel), "verified": len(ok),
-                    "median_t_m": statistics.median(r["t_err_m"] for r in ok) if ok else None,
-                    "median_r_deg": statistics.median(r["r_err_deg"] for r in ok) if ok else None,
-                    "max_t_m": max(r["t_err_m"] for r in ok) if ok else None,
-                    "max_r_deg": max(r["r_err_deg"] for r in ok) if ok else None,
-                    "median_s": statistics.median(r["s"] for r in sel)}  # fmt: skip
+            item = {
+                "matcher": name,
+                "offset_m": metres,
+                "offset_deg": degrees,
+                "n": len(sel),
+                "verified": len(ok),
+                "median_t_m": statistics.median(r["t_err_m"] for r in ok) if ok else None,
+                "median_r_deg": statistics.median(r["r_err_deg"] for r in ok) if ok else None,
+                "max_t_m": max(r["t_err_m"] for r in ok) if ok else None,
+                "max_r_deg": max(r["r_err_deg"] for r in ok) if ok else None,
+                "median_s": statistics.median(r["s"] for r in sel),
+            }
             summary.append(item)
-            fmt = lambda t, r: "-" if t is None else f"{t:.3f} m / {r:.2f}°"  # noqa: E731
-            table.add_row(name, f"{metres} m / {degrees}°", f"{len(ok)}/{len(sel)}",
-                          fmt(item["median_t_m"], item["median_r_deg"]), fmt(item["max_t_m"], item["max_r_deg"]),
-                          f"{item['median_s']:.2f}")  # fmt: skip
+            fmt = lambda t, r: "-" if t is None else f"{t:.3f} m / {r:.2f}°"
+            table.add_row(
+                name,
+                f"{metres} m / {degrees}°",
+                f"{len(ok)}/{len(sel)}",
+                fmt(item["median_t_m"], item["median_r_deg"]),
+                fmt(item["max_t_m"], item["max_r_deg"]),
+                f"{item['median_s']:.2f}",
+            )
     console.print(table)
     if args.json:
-        args.json.write_text(json.dumps({"world": str(args.world), "size": [w, h], "summary": summary, "rows": rows},
-                                        indent=1))  # fmt: skip
+        args.json.write_text(
+            json.dumps({"world": str(args.world), "size": [w, h], "summary": summary, "rows": rows}, indent=1)
+        )
 
 
 if __name__ == "__main__":

@@ -21,13 +21,13 @@ import torch
 from rich.console import Console
 from rich.table import Table
 
-from splatmap.mapdata import load_map, load_queries
 from reloc.retrieval.descriptors import DESCRIPTORS, make_descriptor
 from reloc.retrieval.index import IndexConfig
 from reloc.retrieval.mapindex import index_map
 from reloc.retrieval.recall import summarise
 from reloc.retrieval.retrieve import retrieve_queries
 from reloc.retrieval.weights import MissingWeightsError
+from splatmap.mapdata import load_map, load_queries
 
 
 def main() -> None:
@@ -54,14 +54,32 @@ def main() -> None:
             index.save(args.out / world.name / name)
             results = retrieve_queries(index, descriptor, load_queries(world, submaps=load_map(world)))
             summary = summarise(results, index.meta["submaps"])
-            rows.append({"world": world.name, "descriptor": name, "dim": descriptor.dim,
-                         "image_size": list(descriptor.image_size), "frames": index.meta["frames"],
-                         "submaps": index.meta["submaps"], "build_seconds": index.meta["build_seconds"],
-                         **{k: v for k, v in summary.items() if k != "recall_note"}})  # fmt: skip
+            rows.append(
+                {
+                    "world": world.name,
+                    "descriptor": name,
+                    "dim": descriptor.dim,
+                    "image_size": list(descriptor.image_size),
+                    "frames": index.meta["frames"],
+                    "submaps": index.meta["submaps"],
+                    "build_seconds": index.meta["build_seconds"],
+                    **{k: v for k, v in summary.items() if k != "recall_note"},
+                }
+            )
     table = Table(title="Retrieval over submaps (queries with a relevant submap; chance = random ranking)")
-    for col in ("world", "descriptor", "frames / submaps", "positives", "R@1", "R@5", "chance R@1 / R@5",
-                "R@1 reverse / crossing / parallel", "top-1 score pos / hard neg", "ms / query (median)",
-                "index build s"):  # fmt: skip
+    for col in (
+        "world",
+        "descriptor",
+        "frames / submaps",
+        "positives",
+        "R@1",
+        "R@5",
+        "chance R@1 / R@5",
+        "R@1 reverse / crossing / parallel",
+        "top-1 score pos / hard neg",
+        "ms / query (median)",
+        "index build s",
+    ):
         table.add_column(col, justify="right")
     for r in rows:
         by = r["by_revisit"]
@@ -69,16 +87,28 @@ def main() -> None:
             f"{by[k]['recall@1']:.2f}" if k in by else "-" for k in ("reverse", "crossing", "parallel")
         )
         neg = r["hard_negatives"]["top1_score"]
-        table.add_row(r["world"], r["descriptor"], f"{r['frames']} / {r['submaps']}", str(r["positive_count"]),
-                      f"{r['recall@1']:.3f}", f"{r['recall@5']:.3f}",
-                      f"{r['chance_recall@1']:.3f} / {r['chance_recall@5']:.3f}", per_kind,
-                      f"{r['positives_top1_score']['mean']:.3f} / {neg['mean']:.3f}" if neg else "-",
-                      f"{r['ms_per_query']['median']:.0f}", f"{r['build_seconds']:.1f}")  # fmt: skip
+        table.add_row(
+            r["world"],
+            r["descriptor"],
+            f"{r['frames']} / {r['submaps']}",
+            str(r["positive_count"]),
+            f"{r['recall@1']:.3f}",
+            f"{r['recall@5']:.3f}",
+            f"{r['chance_recall@1']:.3f} / {r['chance_recall@5']:.3f}",
+            per_kind,
+            f"{r['positives_top1_score']['mean']:.3f} / {neg['mean']:.3f}" if neg else "-",
+            f"{r['ms_per_query']['median']:.0f}",
+            f"{r['build_seconds']:.1f}",
+        )
     console.print(table)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        machine = {"cpu": platform.processor() or platform.machine(), "torch_threads": torch.get_num_threads(),
-                   "torch": torch.__version__, "date": date.today().isoformat()}  # fmt: skip
+        machine = {
+            "cpu": platform.processor() or platform.machine(),
+            "torch_threads": torch.get_num_threads(),
+            "torch": torch.__version__,
+            "date": date.today().isoformat(),
+        }
         args.json.write_text(json.dumps({"machine": machine, "skipped": skipped, "rows": rows}, indent=1) + "\n")
 
 

@@ -9,7 +9,12 @@ import torch
 
 
 def random_scene(
-    n: int, width: int, height: int, seed: int = 0, sh_degree: int = 3, footprint_px: tuple[float, float] = (0.5, 6.0),
+    n: int,
+    width: int,
+    height: int,
+    seed: int = 0,
+    sh_degree: int = 3,
+    footprint_px: tuple[float, float] = (0.5, 6.0),
     device: str = "cpu",
 ):
     """`n` Gaussians spread through the view frustum of one camera at the origin (OpenCV axes),
@@ -35,8 +40,18 @@ def random_scene(
     viewmat = torch.eye(4)
     viewmat[:3, :3] = R
     viewmat[:3, 3] = torch.tensor([0.05, -0.02, 0.1])
-    scene = dict(means=means, quats=quats, scales=scales, opacities=opacities, colors=coeffs,
-                 viewmats=viewmat[None], Ks=K[None], width=width, height=height, sh_degree=sh_degree)  # fmt: skip
+    scene = dict(
+        means=means,
+        quats=quats,
+        scales=scales,
+        opacities=opacities,
+        colors=coeffs,
+        viewmats=viewmat[None],
+        Ks=K[None],
+        width=width,
+        height=height,
+        sh_degree=sh_degree,
+    )
     return {k: (v.to(device) if torch.is_tensor(v) else v) for k, v in scene.items()}
 
 
@@ -59,10 +74,22 @@ def render_scene(scene: dict, params: dict, backend: str, mode: str, absgrad: bo
     from regsplatfacto.raster import rasterization
 
     out, alpha, meta = rasterization(
-        params["means"], params["quats"], params["scales"], params["opacities"], params["colors"],
-        scene["viewmats"], scene["Ks"], scene["width"], scene["height"], sh_degree=scene["sh_degree"],
-        render_mode=render_mode, packed=False, absgrad=absgrad, rasterize_mode=mode, backend=backend,
-    )  # fmt: skip
+        params["means"],
+        params["quats"],
+        params["scales"],
+        params["opacities"],
+        params["colors"],
+        scene["viewmats"],
+        scene["Ks"],
+        scene["width"],
+        scene["height"],
+        sh_degree=scene["sh_degree"],
+        render_mode=render_mode,
+        packed=False,
+        absgrad=absgrad,
+        rasterize_mode=mode,
+        backend=backend,
+    )
     meta["means2d"].retain_grad()
     return out, alpha, meta
 

@@ -21,13 +21,13 @@ from rich.table import Table
 
 from benchmarks.sixdgs_pose import evaluate
 from reloc.checkpoints import load_pipeline
-from splatmap.mapdata import load_map
 from reloc.pose.backbone import make_backbone
 from reloc.pose.novel_views import NovelViewConfig
 from reloc.pose.rays import RayConfig
 from reloc.pose.scene import GaussianScene
 from reloc.pose.sixdgs import SixDGSConfig
 from reloc.pose.sixdgs_train import TrainConfig, train_sixdgs, views_from_submap
+from splatmap.mapdata import load_map
 
 
 def main() -> None:
@@ -52,8 +52,9 @@ def main() -> None:
     scene = GaussianScene.from_model(pipeline.model)
     entry = {e.name: e for e in load_map(args.world)}[args.submap]
     views = views_from_submap(entry.path)
-    cfg = SixDGSConfig(width=args.width, short_side=args.short_side,
-                       rays=RayConfig(cells=args.cells, max_gaussians=args.max_gaussians))  # fmt: skip
+    cfg = SixDGSConfig(
+        width=args.width, short_side=args.short_side, rays=RayConfig(cells=args.cells, max_gaussians=args.max_gaussians)
+    )
     backbone = make_backbone(cfg.backbone, cfg.short_side, device=args.device)
     args.out.mkdir(parents=True, exist_ok=True)
     results = {}
@@ -61,14 +62,31 @@ def main() -> None:
         novel = NovelViewConfig(count=count, max_offset=args.max_offset, max_yaw_deg=args.max_yaw_deg)
         tcfg = TrainConfig(steps=args.steps, batch=args.batch, novel=novel)
         module = args.out / f"novel_{count}.pt"
-        train_sixdgs(scene, views, backbone, module, cfg, tcfg, args.device,
-                     source={"run_config": str(Path(args.run).resolve()), "checkpoint_step": step})  # fmt: skip
+        train_sixdgs(
+            scene,
+            views,
+            backbone,
+            module,
+            cfg,
+            tcfg,
+            args.device,
+            source={"run_config": str(Path(args.run).resolve()), "checkpoint_step": step},
+        )
         results[count] = {"train": tcfg.to_dict(), **evaluate(module, args.world, args.submap, args.device)}
     (args.out / "summary.json").write_text(json.dumps(results, indent=1))
 
     table = Table(title=f"6DGS on {args.submap}: keyframes only vs with rendered views ({args.device})")
-    for col in ("rendered views", "set", "mode", "median t (m)", "median R (deg)", "R@10m,15°", "R@2m,10°",
-                "median est→keyframe (m)", "median true→keyframe (m)"):  # fmt: skip
+    for col in (
+        "rendered views",
+        "set",
+        "mode",
+        "median t (m)",
+        "median R (deg)",
+        "R@10m,15°",
+        "R@2m,10°",
+        "median est→keyframe (m)",
+        "median true→keyframe (m)",
+    ):
         table.add_column(col, justify="right")
     for count, res in results.items():
         for name, s in res["sets"].items():
@@ -78,9 +96,17 @@ def main() -> None:
                     continue
                 est = [d for d in m["est_to_keyframes_m"] if d is not None]
                 gt = np.median(s["gt_to_keyframes_m"])
-                table.add_row(str(count), f"{name} ({s['n']})", mode, f"{m['median_t_m']:.2f}",
-                              f"{m['median_r_deg']:.1f}", f"{m['recall_10m_15deg']:.2f}", f"{m['recall_2m_10deg']:.2f}",
-                              f"{np.median(est):.2f}" if est else "-", f"{gt:.2f}")  # fmt: skip
+                table.add_row(
+                    str(count),
+                    f"{name} ({s['n']})",
+                    mode,
+                    f"{m['median_t_m']:.2f}",
+                    f"{m['median_r_deg']:.1f}",
+                    f"{m['recall_10m_15deg']:.2f}",
+                    f"{m['recall_2m_10deg']:.2f}",
+                    f"{np.median(est):.2f}" if est else "-",
+                    f"{gt:.2f}",
+                )
     Console(width=160).print(table)
 
 

@@ -22,11 +22,11 @@ from PIL import Image
 from rich.console import Console
 from rich.table import Table
 
-from splatmap.camera import c2w_cv_from_gl, invert_rigid, rotation_angle_deg
-from splatmap.mapdata import load_map, load_queries
 from reloc.pose.backbone import make_backbone
 from reloc.pose.sixdgs import estimate_pose
 from reloc.pose.sixdgs_train import load_sixdgs, views_from_submap
+from splatmap.camera import c2w_cv_from_gl, invert_rigid, rotation_angle_deg
+from splatmap.mapdata import load_map, load_queries
 
 
 def _sync(device: str) -> None:
@@ -42,15 +42,30 @@ def evaluate(module: Path, world: Path, submap: str, device: str) -> dict:
     T_sub_world = invert_rigid(entry.T_world_submap)
     keyframe_c2w = views.c2w_cv.double().numpy()
     sets = {
-        "keyframes": [(n, img, views.K.numpy(), c2w) for n, img, c2w in
-                      zip(views.names, views.images, keyframe_c2w)],  # fmt: skip
-        "queries": [(q.name, np.asarray(Image.open(q.image_path).convert("RGB")), q.intrinsics.K(),
-                     c2w_cv_from_gl(T_sub_world @ q.c2w_gl_world))
-                    for q in load_queries(world) if submap in q.relevant_submaps],  # fmt: skip
+        "keyframes": [
+            (n, img, views.K.numpy(), c2w) for n, img, c2w in zip(views.names, views.images, keyframe_c2w, strict=True)
+        ],
+        "queries": [
+            (
+                q.name,
+                np.asarray(Image.open(q.image_path).convert("RGB")),
+                q.intrinsics.K(),
+                c2w_cv_from_gl(T_sub_world @ q.c2w_gl_world),
+            )
+            for q in load_queries(world)
+            if submap in q.relevant_submaps
+        ],
     }
-    out = {"module": str(module), "submap": submap, "device": device, "rays": int(model.ray_origins.shape[0]),
-           "config": model.cfg.to_dict(), "sets": {}}  # fmt: skip
+    out = {
+        "module": str(module),
+        "submap": submap,
+        "device": device,
+        "rays": int(model.ray_origins.shape[0]),
+        "config": model.cfg.to_dict(),
+        "sets": {},
+    }
     centres = keyframe_c2w[:, :3, 3]
+
     # How far a camera centre lies from the nearest keyframe's: a solve that falls back onto the
     # training trajectory shows as an estimate near it for a query far from it.
     def to_keyframes(c: np.ndarray) -> float:
@@ -58,8 +73,10 @@ def evaluate(module: Path, world: Path, submap: str, device: str) -> dict:
 
     estimate_pose(model, backbone(sets["keyframes"][0][1][None]), torch.tensor(sets["keyframes"][0][2]))  # warm-up
     for name, items in sets.items():
-        rows = {m: {"t_err_m": [], "r_err_deg": [], "ok": [], "confidence": [], "ms": [], "est_to_keyframes_m": []}
-                for m in ("paper", "improved")}  # fmt: skip
+        rows = {
+            m: {"t_err_m": [], "r_err_deg": [], "ok": [], "confidence": [], "ms": [], "est_to_keyframes_m": []}
+            for m in ("paper", "improved")
+        }
         backbone_ms = []
         for _, img, K, gt in items:
             _sync(device)
@@ -77,16 +94,21 @@ def evaluate(module: Path, world: Path, submap: str, device: str) -> dict:
                 r["t_err_m"].append(float(np.linalg.norm(est.c2w_cv[:3, 3] - gt[:3, 3])) if est.ok else float("inf"))
                 r["r_err_deg"].append(float(rotation_angle_deg(est.c2w_cv[:3, :3], gt[:3, :3])) if est.ok else 180.0)
                 r["est_to_keyframes_m"].append(to_keyframes(est.c2w_cv[:3, 3]) if est.ok else None)
-        summary = {"n": len(items), "backbone_ms_median": statistics.median(backbone_ms) if items else None,
-                   "gt_to_keyframes_m": [to_keyframes(gt[:3, 3]) for *_, gt in items]}  # fmt: skip
+        summary = {
+            "n": len(items),
+            "backbone_ms_median": statistics.median(backbone_ms) if items else None,
+            "gt_to_keyframes_m": [to_keyframes(gt[:3, 3]) for *_, gt in items],
+        }
         for mode, r in rows.items():
             t, ang = np.array(r["t_err_m"]), np.array(r["r_err_deg"])
             summary[mode] = {
-                "median_t_m": float(np.median(t)) if len(t) else None, "median_r_deg": float(np.median(ang)) if len(t) else None,
+                "median_t_m": float(np.median(t)) if len(t) else None,
+                "median_r_deg": float(np.median(ang)) if len(t) else None,
                 "recall_10m_15deg": float(np.mean((t < 10) & (ang < 15))) if len(t) else None,
                 "recall_2m_10deg": float(np.mean((t < 2) & (ang < 10))) if len(t) else None,
-                "solve_ms_median": statistics.median(r["ms"]) if len(t) else None, **r,
-            }  # fmt: skip
+                "solve_ms_median": statistics.median(r["ms"]) if len(t) else None,
+                **r,
+            }
         out["sets"][name] = summary
     return out
 
@@ -101,16 +123,34 @@ def main() -> None:
     args = parser.parse_args()
     res = evaluate(args.module, args.world, args.submap, args.device)
     table = Table(title=f"6DGS on {args.submap} ({res['rays']:,} rays, {args.device})")
-    for col in ("set", "n", "mode", "median t (m)", "median R (deg)", "R@10m,15°", "R@2m,10°", "backbone ms", "solve ms"):
+    for col in (
+        "set",
+        "n",
+        "mode",
+        "median t (m)",
+        "median R (deg)",
+        "R@10m,15°",
+        "R@2m,10°",
+        "backbone ms",
+        "solve ms",
+    ):
         table.add_column(col, justify="right")
     for name, s in res["sets"].items():
         for mode in ("paper", "improved"):
             m = s[mode]
             if not s["n"]:
                 continue
-            table.add_row(name, str(s["n"]), mode, f"{m['median_t_m']:.2f}", f"{m['median_r_deg']:.1f}",
-                          f"{m['recall_10m_15deg']:.2f}", f"{m['recall_2m_10deg']:.2f}", f"{s['backbone_ms_median']:.1f}",
-                          f"{m['solve_ms_median']:.1f}")  # fmt: skip
+            table.add_row(
+                name,
+                str(s["n"]),
+                mode,
+                f"{m['median_t_m']:.2f}",
+                f"{m['median_r_deg']:.1f}",
+                f"{m['recall_10m_15deg']:.2f}",
+                f"{m['recall_2m_10deg']:.2f}",
+                f"{s['backbone_ms_median']:.1f}",
+                f"{m['solve_ms_median']:.1f}",
+            )
     Console(width=150).print(table)
     if args.json:
         args.json.write_text(json.dumps(res, indent=1))

@@ -134,13 +134,22 @@ class _WindowProfiler:
         from torch.autograd import DeviceType
 
         # As torch's own table totals it: device-side events only, user annotations (ranges) left out.
-        kernels = sum(e.self_device_time_total for e in events
-                      if e.device_type == DeviceType.CUDA and not e.is_user_annotation) / self.steps  # fmt: skip
+        kernels = (
+            sum(
+                e.self_device_time_total
+                for e in events
+                if e.device_type == DeviceType.CUDA and not e.is_user_annotation
+            )
+            / self.steps
+        )
         launches = sum(e.count for e in events if "LaunchKernel" in e.key) / self.steps
         ops = sum(e.count for e in events if e.key.startswith("aten::")) / self.steps
-        lines = [f"--- profile of steps {self.start}..{self.start + self.steps - 1} ---",
-                 f"per step: wall {1e3 * wall_s:.2f} ms (under the profiler), kernels {kernels / 1e3:.2f} ms of GPU kernel time, "
-                 f"{launches:.0f} kernel launches, {ops:.0f} aten ops"]  # fmt: skip
+        lines = [
+            f"--- profile of steps {self.start}..{self.start + self.steps - 1} ---",
+            f"per step: wall {1e3 * wall_s:.2f} ms (under the profiler), "
+            f"kernels {kernels / 1e3:.2f} ms of GPU kernel time, "
+            f"{launches:.0f} kernel launches, {ops:.0f} aten ops",
+        ]
         # cpu_time_total ranks the enclosing ranges (regsplatfacto's losses, Optimizer.step, backward)
         sort = ["cpu_time_total", "self_cpu_time_total"] + (["self_cuda_time_total"] if cuda else [])
         for key in sort:
@@ -170,13 +179,26 @@ def _summary(block_ms: list[float]) -> dict:
     }
 
 
-def run(method: str, data: Path, steps: int, out: Path, overrides: list[str], common: list[str], profiler: _WindowProfiler | None = None,
-        partial: Path | None = None, cprofile: Path | None = None, metrics: bool = True) -> dict:
+def run(
+    method: str,
+    data: Path,
+    steps: int,
+    out: Path,
+    overrides: list[str],
+    common: list[str],
+    profiler: _WindowProfiler | None = None,
+    partial: Path | None = None,
+    cprofile: Path | None = None,
+    metrics: bool = True,
+) -> dict:
     from nerfstudio.engine.trainer import Trainer
 
     from reloc.eval.recon import reconstruction_metrics
 
-    settings = {"set": [] if method == "splatfacto" else list(overrides), "set_all": list(common)}  # --set: variants only
+    settings = {
+        "set": [] if method == "splatfacto" else list(overrides),
+        "set_all": list(common),
+    }  # --set: variants only
     config = build_config(method, data, steps, out, settings["set"], settings["set_all"])
     config.set_timestamp()
     config.save_config()
@@ -213,8 +235,17 @@ def run(method: str, data: Path, steps: int, out: Path, overrides: list[str], co
             block_ms.append(float("nan") if mark["profiled"] else 1e3 * (now - mark["t"]) / BLOCK)
             mark["t"], mark["profiled"] = now, False
             if partial is not None and mark["n"] % 1000 == 0:  # survives a run cut short by a time limit
-                partial.write_text(json.dumps({"method": method, "steps_done": mark["n"], **settings, **_summary(block_ms),
-                                               "gaussians": int(trainer.pipeline.model.means.shape[0])}))  # fmt: skip
+                partial.write_text(
+                    json.dumps(
+                        {
+                            "method": method,
+                            "steps_done": mark["n"],
+                            **settings,
+                            **_summary(block_ms),
+                            "gaussians": int(trainer.pipeline.model.means.shape[0]),
+                        }
+                    )
+                )
         return result
 
     trainer.train_iteration = timed
@@ -235,10 +266,14 @@ def run(method: str, data: Path, steps: int, out: Path, overrides: list[str], co
         pstats.Stats(prof).sort_stats("tottime").print_stats(25)
     wall = time.perf_counter() - t0
     result = {
-        "method": method, "steps": steps, **settings, "wall_s": wall, **_summary(block_ms),
+        "method": method,
+        "steps": steps,
+        **settings,
+        "wall_s": wall,
+        **_summary(block_ms),
         "peak_gpu_mem_gib": torch.cuda.max_memory_allocated() / 2**30 if cuda else None,
         "config": str(config.get_base_dir() / "config.yml"),
-    }  # fmt: skip
+    }
     result["gaussians"] = int(trainer.pipeline.model.means.shape[0])
     graphs = getattr(trainer.pipeline.model, "loss_graphs", None)
     if graphs is not None:  # regsplatfacto: how many CUDA graphs the geometric losses ran through
@@ -260,18 +295,41 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20000)
     parser.add_argument("--out", type=Path, default=Path("/tmp/train_timing"))
     parser.add_argument("--json", type=Path, default=None)
-    parser.add_argument("--set", nargs="*", default=[], metavar="PATH=VALUE",
-                        help="config overrides for the regsplatfacto variants, e.g. pipeline.model.chamfer_start=200")
-    parser.add_argument("--set-all", nargs="*", default=[], metavar="PATH=VALUE",
-                        help="config overrides for every method, splatfacto included, e.g. pipeline.model.num_downscales=0")
+    parser.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="PATH=VALUE",
+        help="config overrides for the regsplatfacto variants, e.g. pipeline.model.chamfer_start=200",
+    )
+    parser.add_argument(
+        "--set-all",
+        nargs="*",
+        default=[],
+        metavar="PATH=VALUE",
+        help="config overrides for every method, splatfacto included, e.g. pipeline.model.num_downscales=0",
+    )
     parser.add_argument("--partial", type=Path, default=None, help="timings so far, rewritten every 1000 steps")
-    parser.add_argument("--profile", nargs=2, type=int, default=None, metavar=("START", "STEPS"),
-                        help="torch.profiler over STEPS steps from START: device vs wall time per step, top ops "
-                             "(those blocks are left out of the timings)")
+    parser.add_argument(
+        "--profile",
+        nargs=2,
+        type=int,
+        default=None,
+        metavar=("START", "STEPS"),
+        help="torch.profiler over STEPS steps from START: device vs wall time per step, top ops "
+        "(those blocks are left out of the timings)",
+    )
     parser.add_argument("--profile-dir", type=Path, default=None, help="write each method's profile table here")
-    parser.add_argument("--cprofile", type=Path, default=None, metavar="FILE",
-                        help="run under cProfile, print the top functions and dump FILE_<method> stats")
-    parser.add_argument("--no-metrics", action="store_true", help="skip the Table I metrics after training (timing only)")
+    parser.add_argument(
+        "--cprofile",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="run under cProfile, print the top functions and dump FILE_<method> stats",
+    )
+    parser.add_argument(
+        "--no-metrics", action="store_true", help="skip the Table I metrics after training (timing only)"
+    )
     args = parser.parse_args()
     _patch_nerfstudio_for_offline_splatfacto()
     import regsplatfacto.method_configs  # noqa: F401  (registers the plugin before nerfstudio's registry is read)
@@ -283,8 +341,20 @@ def main() -> None:
         if args.profile:
             table = args.profile_dir / f"profile_{m}.txt" if args.profile_dir else None
             profiler = _WindowProfiler(*args.profile, table_path=table)
-        rows.append(run(m, args.data, args.steps, args.out, args.set, args.set_all, profiler, partial, args.cprofile,
-                        not args.no_metrics))
+        rows.append(
+            run(
+                m,
+                args.data,
+                args.steps,
+                args.out,
+                args.set,
+                args.set_all,
+                profiler,
+                partial,
+                args.cprofile,
+                not args.no_metrics,
+            )
+        )
         if args.json:
             args.json.write_text(json.dumps({"device": _device(), "torch": torch.__version__, "runs": rows}, indent=1))
     device = _device()

@@ -48,13 +48,25 @@ def main() -> None:
     env = dict(os.environ, TORCH_COMPILE_DISABLE="1", OMP_NUM_THREADS="1")
 
     def train(method: str) -> subprocess.CompletedProcess:
-        return subprocess.run([str(bin_dir / "ns-train"), method, "--output-dir", str(args.out / "outputs"), *short,
-                               "metric-submap", "--data", str(world / "submap_001")],
-                              capture_output=True, text=True, env=env)  # fmt: skip
+        return subprocess.run(
+            [
+                str(bin_dir / "ns-train"),
+                method,
+                "--output-dir",
+                str(args.out / "outputs"),
+                *short,
+                "metric-submap",
+                "--data",
+                str(world / "submap_001"),
+            ],
+            capture_output=True,
+            text=True,
+            env=env,
+        )
 
     t0 = time.perf_counter()
     with ThreadPoolExecutor(max_workers=2) as pool:
-        procs = dict(zip(VARIANTS, pool.map(train, VARIANTS)))
+        procs = dict(zip(VARIANTS, pool.map(train, VARIANTS), strict=True))
     wall = time.perf_counter() - t0
     rows = []
     for method, proc in procs.items():
@@ -66,15 +78,24 @@ def main() -> None:
         fresh = config.pipeline.setup(device="cpu", test_mode="val")
         fresh.eval()
         before, after = reconstruction_metrics(fresh), reconstruction_metrics(pipeline)
-        rows.append({"method": method, "psnr": [before["psnr"], after["psnr"]],
-                     "chamfer": [before["chamfer"], after["chamfer"]],
-                     "gaussians": int(pipeline.model.num_points)})  # fmt: skip
+        rows.append(
+            {
+                "method": method,
+                "psnr": [before["psnr"], after["psnr"]],
+                "chamfer": [before["chamfer"], after["chamfer"]],
+                "gaussians": int(pipeline.model.num_points),
+            }
+        )
     table = Table(title=f"tests/test_training.py's schedule: untrained -> trained ({wall:.0f} s for the six trainings)")
     for col in ("variant", "PSNR", "Chamfer (m)", "Gaussians"):
         table.add_column(col, justify="right")
     for r in rows:
-        table.add_row(r["method"], "{:.2f} -> {:.2f}".format(*r["psnr"]), "{:.3f} -> {:.3f}".format(*r["chamfer"]),
-                      f"{r['gaussians']:,}")  # fmt: skip
+        table.add_row(
+            r["method"],
+            "{:.2f} -> {:.2f}".format(*r["psnr"]),
+            "{:.3f} -> {:.3f}".format(*r["chamfer"]),
+            f"{r['gaussians']:,}",
+        )
     Console().print(table)
     if args.json:
         args.json.write_text(json.dumps({"training_wall_s": wall, "rows": rows}, indent=1))

@@ -13,7 +13,6 @@ the step gets faster with fewer ops, not with faster kernels.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
 
 import torch
 import torch.nn.functional as F
@@ -26,8 +25,9 @@ class FusedSSIM(torch.nn.Module):
     `SSIM(data_range, size_average=True, channel=C)` (11-tap Gaussian window, sigma 1.5, valid
     convolution, K = (0.01, 0.03)), with the five filtered maps computed in one stacked pass."""
 
-    def __init__(self, data_range: float = 1.0, win_size: int = 11, win_sigma: float = 1.5,
-                 k: tuple[float, float] = (0.01, 0.03)):  # fmt: skip
+    def __init__(
+        self, data_range: float = 1.0, win_size: int = 11, win_sigma: float = 1.5, k: tuple[float, float] = (0.01, 0.03)
+    ):
         super().__init__()
         coords = torch.arange(win_size, dtype=torch.float) - win_size // 2
         g = torch.exp(-(coords**2) / (2 * win_sigma**2))
@@ -46,7 +46,9 @@ class FusedSSIM(torch.nn.Module):
 
     def forward(self, x: Tensor, y: Tensor) -> Tensor:
         if x.shape != y.shape or x.dim() != 4:
-            raise ValueError(f"SSIM needs two [B, C, H, W] batches of one shape, got {tuple(x.shape)} and {tuple(y.shape)}")
+            raise ValueError(
+                f"SSIM needs two [B, C, H, W] batches of one shape, got {tuple(x.shape)} and {tuple(y.shape)}"
+            )
         mu_x, mu_y, xx, yy, xy = self._filter(torch.cat([x, y, x * x, y * y, x * y], dim=1)).chunk(5, dim=1)
         mu_xx, mu_yy, mu_xy = mu_x.pow(2), mu_y.pow(2), mu_x * mu_y
         cs = (2 * (xy - mu_xy) + self.c2) / ((xx - mu_xx) + (yy - mu_yy) + self.c2)
@@ -58,5 +60,5 @@ class FusedSSIM(torch.nn.Module):
 class FusedAdamOptimizerConfig(AdamOptimizerConfig):
     """nerfstudio's `AdamOptimizerConfig` building torch's fused Adam (same update, one kernel)."""
 
-    fused: Optional[bool] = True
+    fused: bool | None = True
     """True: torch's fused implementation; None: torch's default (multi-tensor on CUDA)."""

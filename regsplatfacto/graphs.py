@@ -10,7 +10,7 @@ replays them afterwards. On a CPU, or with `enabled=False`, it calls the functio
 
 from __future__ import annotations
 
-from typing import Callable, Hashable
+from collections.abc import Callable, Hashable
 
 import torch
 from rich.console import Console
@@ -47,11 +47,14 @@ class GraphCache:
             # Fresh leaves as the static inputs: the capture's warm-up runs never touch the caller's graph.
             static = tuple(a.detach().clone().requires_grad_(a.requires_grad) for a in args)
             try:
-                graphed = torch.cuda.make_graphed_callables(fn, static, num_warmup_iters=self.warmup,
-                                                            allow_unused_input=True)  # fmt: skip
+                graphed = torch.cuda.make_graphed_callables(
+                    fn, static, num_warmup_iters=self.warmup, allow_unused_input=True
+                )
             except RuntimeError as err:  # an op that cannot be captured: say so, and run this one eagerly
-                CONSOLE.print(f"[yellow]regsplatfacto: CUDA graph capture failed for {key} ({err}); "
-                              "these calls run eagerly (slower, same numbers)[/yellow]")  # fmt: skip
+                CONSOLE.print(
+                    f"[yellow]regsplatfacto: CUDA graph capture failed for {key} ({err}); "
+                    "these calls run eagerly (slower, same numbers)[/yellow]"
+                )
                 graphed = fn
                 self.failed.append(f"{key}: {err}")
             self._graphs[signature] = graphed

@@ -42,7 +42,9 @@ def _reduce(d: Tensor, reduction: str, weights: Tensor | None = None) -> Tensor:
     return total / w.sum().clamp_min(1) if reduction == "mean" else total
 
 
-def chamfer_accuracy(points: Tensor, lidar: LidarCloud, reduction: str = "mean", weights: Tensor | None = None) -> Tensor:
+def chamfer_accuracy(
+    points: Tensor, lidar: LidarCloud, reduction: str = "mean", weights: Tensor | None = None
+) -> Tensor:
     """L_acc: distance from each rendered point `[M, 3]` to its nearest LiDAR point, averaged (or
     summed) over the points whose `weights` (bool `[M]`, from `sample_where`) are set. The match is
     fixed (no gradient); the distance is differentiable in `points`."""
@@ -53,8 +55,13 @@ def chamfer_accuracy(points: Tensor, lidar: LidarCloud, reduction: str = "mean",
     return _reduce((points - lidar.nearest(points)).norm(dim=-1), reduction, weights)
 
 
-def chamfer_completeness(lidar_points: Tensor, points: Tensor, reduction: str = "mean",
-                         lidar_weights: Tensor | None = None, point_weights: Tensor | None = None) -> Tensor:
+def chamfer_completeness(
+    lidar_points: Tensor,
+    points: Tensor,
+    reduction: str = "mean",
+    lidar_weights: Tensor | None = None,
+    point_weights: Tensor | None = None,
+) -> Tensor:
     """L_comp: distance from each LiDAR point `[K, 3]` to its nearest rendered point `[M, 3]`,
     averaged (or summed) over the LiDAR points whose `lidar_weights` are set, matched only to the
     rendered points whose `point_weights` are set; differentiable in `points` (the match is found
@@ -101,13 +108,11 @@ def masked_mean_pool(values: Tensor, valid: Tensor, factor: int) -> tuple[Tensor
     if factor == 1:
         return values, valid
     v = valid.to(values.dtype).permute(2, 0, 1)[None]
-    x = (values.permute(2, 0, 1)[None] * v)
+    x = values.permute(2, 0, 1)[None] * v
     num = torch.nn.functional.avg_pool2d(x, factor, ceil_mode=False)
     den = torch.nn.functional.avg_pool2d(v, factor, ceil_mode=False)
     out = (num / den.clamp_min(1e-12))[0].permute(1, 2, 0)
     return out, (den[0].permute(1, 2, 0) > 0)
-
-
 
 
 @dataclass(frozen=True)
@@ -130,12 +135,23 @@ class GeometricTerms:
     @property
     def names(self) -> tuple[str, ...]:
         """Loss-dict names of the terms `geometric_losses` returns, in its order."""
-        on = (("mvs_depth", self.depth_weight > 0), ("mvs_normal", self.normal_weight > 0), ("lidar_chamfer", self.chamfer))
+        on = (
+            ("mvs_depth", self.depth_weight > 0),
+            ("mvs_normal", self.normal_weight > 0),
+            ("lidar_chamfer", self.chamfer),
+        )
         return tuple(name for name, active in on if active)
 
 
-def geometric_losses(terms: GeometricTerms, lidar: LidarCloud | None, depth: Tensor, covered: Tensor, K: Tensor,
-                     w2c_cv: Tensor, *priors: Tensor) -> tuple[Tensor, ...]:  # fmt: skip
+def geometric_losses(
+    terms: GeometricTerms,
+    lidar: LidarCloud | None,
+    depth: Tensor,
+    covered: Tensor,
+    K: Tensor,
+    w2c_cv: Tensor,
+    *priors: Tensor,
+) -> tuple[Tensor, ...]:
     """The geometric terms of one rendered view, in the order of `terms.names`: the weighted MVS
     depth L1 and normal cosine, and the unweighted Chamfer term (its weight follows the schedule).
 
@@ -153,7 +169,9 @@ def geometric_losses(terms: GeometricTerms, lidar: LidarCloud | None, depth: Ten
         prior = priors.pop(0)
         prior, valid = masked_mean_pool(prior, prior.norm(dim=-1, keepdim=True) > 0.5, terms.factor)
         normals, ok = normals_from_depth(depth, K, covered)
-        out.append(terms.normal_weight * normal_cosine(normals, torch.nn.functional.normalize(prior, dim=-1), ok & valid))
+        out.append(
+            terms.normal_weight * normal_cosine(normals, torch.nn.functional.normalize(prior, dim=-1), ok & valid)
+        )
     if terms.chamfer:
         if lidar is None:
             raise ValueError("the Chamfer term needs the submap's LiDAR cloud")
@@ -161,8 +179,9 @@ def geometric_losses(terms: GeometricTerms, lidar: LidarCloud | None, depth: Ten
     return tuple(out)
 
 
-def view_chamfer(terms: GeometricTerms, lidar: LidarCloud, depth: Tensor, covered: Tensor, K: Tensor,
-                 w2c_cv: Tensor) -> Tensor:  # fmt: skip
+def view_chamfer(
+    terms: GeometricTerms, lidar: LidarCloud, depth: Tensor, covered: Tensor, K: Tensor, w2c_cv: Tensor
+) -> Tensor:
     """Symmetric Chamfer between the rendered-depth points of one view and the LiDAR cloud:
     accuracy (rendered -> LiDAR) + lambda_comp x completeness (in-view LiDAR -> rendered), over
     `terms.chamfer_samples` points of each side (fixed-size samples with masks: no host sync)."""

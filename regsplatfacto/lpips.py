@@ -33,8 +33,10 @@ class OfflineLPIPS:
                 self._metric = LearnedPerceptualImagePatchSimilarity(normalize=True)
             else:
                 self._missing = True
-                CONSOLE.print(f"[yellow]LPIPS skipped: AlexNet weights not found at {path} (no download is "
-                              "attempted; put alexnet-owt-7be5be79.pth there to enable it)")  # fmt: skip
+                CONSOLE.print(
+                    f"[yellow]LPIPS skipped: AlexNet weights not found at {path} (no download is "
+                    "attempted; put alexnet-owt-7be5be79.pth there to enable it)"
+                )
         if self._missing:
             return torch.tensor(float("nan"))
         return self._metric.to(a.device)(a, b)

@@ -47,17 +47,28 @@ def _optimizers(steps: int) -> dict:
         return FusedAdamOptimizerConfig(lr=lr, eps=1e-15)
 
     return {
-        "means": {"optimizer": adam(1.6e-4), "scheduler": ExponentialDecaySchedulerConfig(lr_final=1.6e-6, max_steps=steps)},
+        "means": {
+            "optimizer": adam(1.6e-4),
+            "scheduler": ExponentialDecaySchedulerConfig(lr_final=1.6e-6, max_steps=steps),
+        },
         "features_dc": {"optimizer": adam(0.0025), "scheduler": None},
         "features_rest": {"optimizer": adam(0.0025 / 20), "scheduler": None},
         "opacities": {"optimizer": adam(0.05), "scheduler": None},
         "scales": {"optimizer": adam(0.005), "scheduler": None},
         "quats": {"optimizer": adam(0.001), "scheduler": None},
-        "camera_opt": {"optimizer": adam(1e-4), "scheduler": ExponentialDecaySchedulerConfig(
-            lr_final=5e-7, max_steps=steps, warmup_steps=1000, lr_pre_warmup=0)},
-        "bilateral_grid": {"optimizer": adam(2e-3), "scheduler": ExponentialDecaySchedulerConfig(
-            lr_final=1e-4, max_steps=steps, warmup_steps=1000, lr_pre_warmup=0)},
-    }  # fmt: skip
+        "camera_opt": {
+            "optimizer": adam(1e-4),
+            "scheduler": ExponentialDecaySchedulerConfig(
+                lr_final=5e-7, max_steps=steps, warmup_steps=1000, lr_pre_warmup=0
+            ),
+        },
+        "bilateral_grid": {
+            "optimizer": adam(2e-3),
+            "scheduler": ExponentialDecaySchedulerConfig(
+                lr_final=1e-4, max_steps=steps, warmup_steps=1000, lr_pre_warmup=0
+            ),
+        },
+    }
 
 
 def _method(name: str, description: str, steps: int, lidar_init: bool, mvs: bool, chamfer: bool) -> MethodSpecification:
@@ -88,21 +99,53 @@ def _method(name: str, description: str, steps: int, lidar_init: bool, mvs: bool
     return MethodSpecification(config=config, description=description)
 
 
-regsplatfacto = _method("regsplatfacto", "Geometry-aware splatfacto: LiDAR init + MVS depth/normals + LiDAR Chamfer",
-                        20000, lidar_init=True, mvs=True, chamfer=True)  # fmt: skip
-regsplatfacto_photo = _method("regsplatfacto-photo", "Table I '3DGS': photometric only, random init (metric frame)",
-                              30000, lidar_init=False, mvs=False, chamfer=False)  # fmt: skip
-regsplatfacto_lidar = _method("regsplatfacto-lidar", "Table I '3DGS + LiDAR': LiDAR-seeded, photometric",
-                              20000, lidar_init=True, mvs=False, chamfer=False)  # fmt: skip
-regsplatfacto_mvsa = _method("regsplatfacto-mvsa", "Table I '3DGS + MVSA': MVS depth/normals, random init",
-                             20000, lidar_init=False, mvs=True, chamfer=False)  # fmt: skip
-regsplatfacto_mvsa_lidar = _method("regsplatfacto-mvsa-lidar", "Table I '3DGS + MVSA + LiDAR'",
-                                   20000, lidar_init=True, mvs=True, chamfer=False)  # fmt: skip
-regsplatfacto_chamfer_lidar = _method("regsplatfacto-chamfer-lidar", "Table I '3DGS + Chamfer + LiDAR'",
-                                      20000, lidar_init=True, mvs=False, chamfer=True)  # fmt: skip
+regsplatfacto = _method(
+    "regsplatfacto",
+    "Geometry-aware splatfacto: LiDAR init + MVS depth/normals + LiDAR Chamfer",
+    20000,
+    lidar_init=True,
+    mvs=True,
+    chamfer=True,
+)
+regsplatfacto_photo = _method(
+    "regsplatfacto-photo",
+    "Table I '3DGS': photometric only, random init (metric frame)",
+    30000,
+    lidar_init=False,
+    mvs=False,
+    chamfer=False,
+)
+regsplatfacto_lidar = _method(
+    "regsplatfacto-lidar",
+    "Table I '3DGS + LiDAR': LiDAR-seeded, photometric",
+    20000,
+    lidar_init=True,
+    mvs=False,
+    chamfer=False,
+)
+regsplatfacto_mvsa = _method(
+    "regsplatfacto-mvsa",
+    "Table I '3DGS + MVSA': MVS depth/normals, random init",
+    20000,
+    lidar_init=False,
+    mvs=True,
+    chamfer=False,
+)
+regsplatfacto_mvsa_lidar = _method(
+    "regsplatfacto-mvsa-lidar", "Table I '3DGS + MVSA + LiDAR'", 20000, lidar_init=True, mvs=True, chamfer=False
+)
+regsplatfacto_chamfer_lidar = _method(
+    "regsplatfacto-chamfer-lidar", "Table I '3DGS + Chamfer + LiDAR'", 20000, lidar_init=True, mvs=False, chamfer=True
+)
 
 VARIANTS = {
     spec.config.method_name: spec
-    for spec in (regsplatfacto_photo, regsplatfacto_lidar, regsplatfacto_mvsa, regsplatfacto_mvsa_lidar,
-                 regsplatfacto_chamfer_lidar, regsplatfacto)  # fmt: skip
+    for spec in (
+        regsplatfacto_photo,
+        regsplatfacto_lidar,
+        regsplatfacto_mvsa,
+        regsplatfacto_mvsa_lidar,
+        regsplatfacto_chamfer_lidar,
+        regsplatfacto,
+    )
 }

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass, field
-from typing import Dict, Literal, Optional, Tuple, Type, Union
+from typing import Literal
 
 import torch
 from nerfstudio.models.splatfacto import SplatfactoModelConfig
@@ -30,7 +30,7 @@ from splatmap.lidar import LidarCloud
 class RegSplatfactoModelConfig(SplatfactoModelConfig):
     """splatfacto's settings plus the geometric supervision; all overridable from `ns-train`."""
 
-    _target: Type = field(default_factory=lambda: RegSplatfactoModel)
+    _target: type = field(default_factory=lambda: RegSplatfactoModel)
     background_color: Literal["random", "black", "white"] = "black"
     """Black: the sky of the planetary-analog worlds is black, and a random background would make
     Gaussians paint it (floaters)."""
@@ -88,17 +88,26 @@ class RegSplatfactoModel(SplatfactoBase):
         meta = self.kwargs.get("metadata", {})
         cfg = self.config
         submap = meta.get("submap", "the submap")
-        for weight, key, what in ((cfg.depth_loss_weight, "depth_filenames", "depth"),
-                                  (cfg.normal_loss_weight, "normal_filenames", "normal")):  # fmt: skip
+        for weight, key, what in (
+            (cfg.depth_loss_weight, "depth_filenames", "depth"),
+            (cfg.normal_loss_weight, "normal_filenames", "normal"),
+        ):
             if weight > 0 and meta.get(key) is None:
-                raise ValueError(f"{submap}: this variant needs MVS {what} priors ({what}_file_path in "
-                                 "transforms.json), and the submap has none; run `reloc-mvs` first or use a "
-                                 "variant without MVS supervision")  # fmt: skip
+                raise ValueError(
+                    f"{submap}: this variant needs MVS {what} priors ({what}_file_path in "
+                    "transforms.json), and the submap has none; run `reloc-mvs` first or use a "
+                    "variant without MVS supervision"
+                )
         if cfg.chamfer_weight > 0 and "lidar_xyz" not in meta:
             raise ValueError(f"{submap}: the Chamfer loss needs the LiDAR cloud (metric-submap dataparser)")
-        if max(cfg.depth_loss_weight, cfg.normal_loss_weight, cfg.chamfer_weight) > 0 and not cfg.output_depth_during_training:
-            raise ValueError("the MVS and Chamfer losses need the rendered depth: set "
-                             "--pipeline.model.output-depth-during-training True or turn those losses off")  # fmt: skip
+        if (
+            max(cfg.depth_loss_weight, cfg.normal_loss_weight, cfg.chamfer_weight) > 0
+            and not cfg.output_depth_during_training
+        ):
+            raise ValueError(
+                "the MVS and Chamfer losses need the rendered depth: set "
+                "--pipeline.model.output-depth-during-training True or turn those losses off"
+            )
         if cfg.lidar_init and self.seed_points is not None:
             xyz, colours = self.seed_points
         else:
@@ -133,20 +142,40 @@ class RegSplatfactoModel(SplatfactoBase):
                     group["lr"] = base
 
     def render(
-        self, crop: Union[torch.Tensor, slice], colors: torch.Tensor, sh_degree: Optional[int], viewmat: torch.Tensor,
-        K: torch.Tensor, width: int, height: int, with_depth: bool,
-    ) -> Tuple[torch.Tensor, torch.Tensor, Optional[torch.Tensor]]:
+        self,
+        crop: torch.Tensor | slice,
+        colors: torch.Tensor,
+        sh_degree: int | None,
+        viewmat: torch.Tensor,
+        K: torch.Tensor,
+        width: int,
+        height: int,
+        with_depth: bool,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """Through the device-neutral dispatch, with depth in a pass of its own for the photometric
         densification statistic, and the view kept for the geometric losses."""
         depth_pass = self.training and with_depth and self.config.densify_gradient == "photometric"
         render_mode = "RGB+ED" if with_depth and not depth_pass else "RGB"
         render, alpha, self.info = rasterization(
-            means=self.means[crop], quats=self.quats[crop], scales=torch.exp(self.scales[crop]),
-            opacities=torch.sigmoid(self.opacities[crop]).squeeze(-1), colors=colors, viewmats=viewmat, Ks=K,
-            width=width, height=height, packed=False, near_plane=0.01, far_plane=1e10, render_mode=render_mode,
-            sh_degree=sh_degree, sparse_grad=False, absgrad=self.strategy.absgrad,
-            rasterize_mode=self.config.rasterize_mode, backend=self.config.rasterizer,
-        )  # fmt: skip
+            means=self.means[crop],
+            quats=self.quats[crop],
+            scales=torch.exp(self.scales[crop]),
+            opacities=torch.sigmoid(self.opacities[crop]).squeeze(-1),
+            colors=colors,
+            viewmats=viewmat,
+            Ks=K,
+            width=width,
+            height=height,
+            packed=False,
+            near_plane=0.01,
+            far_plane=1e10,
+            render_mode=render_mode,
+            sh_degree=sh_degree,
+            sparse_grad=False,
+            absgrad=self.strategy.absgrad,
+            rasterize_mode=self.config.rasterize_mode,
+            backend=self.config.rasterizer,
+        )
         depth = None
         if depth_pass:
             depth, _, self.info["means2d_depth"] = render_expected_depth(self.info, backend=self.config.rasterizer)
@@ -155,11 +184,13 @@ class RegSplatfactoModel(SplatfactoBase):
         # The torch rasterizer's pairs serve only the depth pass; self.info lives until the next step.
         self.info.pop("pairs", None)
         if self.training:
-            self.strategy.step_pre_backward(self.gauss_params, self.optimizers, self.strategy_state, self.step, self.info)
+            self.strategy.step_pre_backward(
+                self.gauss_params, self.optimizers, self.strategy_state, self.step, self.info
+            )
             self._view = (K[0], viewmat[0])  # intrinsics at this resolution, w2c (OpenCV)
         return render[..., :3], alpha, depth
 
-    def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, torch.Tensor]:
+    def get_loss_dict(self, outputs, batch, metrics_dict=None) -> dict[str, torch.Tensor]:
         loss = super().get_loss_dict(outputs, batch, metrics_dict)
         if not self.training or self._view is None:
             return loss
@@ -167,30 +198,43 @@ class RegSplatfactoModel(SplatfactoBase):
             loss.update(self._geometric_losses(outputs, batch))
         return loss
 
-    def _geometric_losses(self, outputs, batch) -> Dict[str, torch.Tensor]:
+    def _geometric_losses(self, outputs, batch) -> dict[str, torch.Tensor]:
         """This step's MVS and Chamfer terms (`losses.geometric_losses`), through a CUDA graph on a GPU."""
         cfg = self.config
         K, w2c = self._view
         weight = losses.chamfer_weight(self.step, cfg.chamfer_start, cfg.chamfer_end, cfg.chamfer_weight)
         terms = losses.GeometricTerms(
-            depth_weight=cfg.depth_loss_weight, normal_weight=cfg.normal_loss_weight, chamfer=weight > 0,
-            factor=self.downscale_factor(), chamfer_samples=cfg.chamfer_samples,
-            chamfer_reduction=cfg.chamfer_reduction, completeness_weight=cfg.completeness_weight,
-        )  # fmt: skip
+            depth_weight=cfg.depth_loss_weight,
+            normal_weight=cfg.normal_loss_weight,
+            chamfer=weight > 0,
+            factor=self.downscale_factor(),
+            chamfer_samples=cfg.chamfer_samples,
+            chamfer_reduction=cfg.chamfer_reduction,
+            completeness_weight=cfg.completeness_weight,
+        )
         if not terms.names:
             return {}
-        priors = [batch[key].to(self.device) for key, on in (("depth_prior", terms.depth_weight > 0),
-                                                              ("normal_prior", terms.normal_weight > 0)) if on]  # fmt: skip
+        priors = [
+            batch[key].to(self.device)
+            for key, on in (("depth_prior", terms.depth_weight > 0), ("normal_prior", terms.normal_weight > 0))
+            if on
+        ]
         covered = outputs["accumulation"].detach() > cfg.min_accumulation
-        values = self.loss_graphs(terms, functools.partial(losses.geometric_losses, terms, self.lidar),
-                                  outputs["depth"], covered, K, w2c, *priors)  # fmt: skip
-        loss = dict(zip(terms.names, values))
+        values = self.loss_graphs(
+            terms,
+            functools.partial(losses.geometric_losses, terms, self.lidar),
+            outputs["depth"],
+            covered,
+            K,
+            w2c,
+            *priors,
+        )
+        loss = dict(zip(terms.names, values, strict=True))
         if "lidar_chamfer" in loss:
             loss["lidar_chamfer"] = weight * loss["lidar_chamfer"]
         return loss
 
-    def get_metrics_dict(self, outputs, batch) -> Dict[str, torch.Tensor]:
+    def get_metrics_dict(self, outputs, batch) -> dict[str, torch.Tensor]:
         metrics = super().get_metrics_dict(outputs, batch)
         metrics["scene_scale"] = torch.tensor(self.scene_scale)
         return metrics
-

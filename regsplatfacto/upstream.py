@@ -77,9 +77,17 @@ def rasterize_to_pixels(means2d: Tensor, features: Tensor, meta: dict) -> tuple[
     from gsplat.cuda._wrapper import rasterize_to_pixels as gsplat_rasterize_to_pixels
 
     return gsplat_rasterize_to_pixels(
-        means2d, meta["conics"], features, meta["opacities"], meta["width"], meta["height"], meta["tile_size"],
-        meta["isect_offsets"], meta["flatten_ids"], packed=meta["camera_ids"] is not None,
-    )  # fmt: skip
+        means2d,
+        meta["conics"],
+        features,
+        meta["opacities"],
+        meta["width"],
+        meta["height"],
+        meta["tile_size"],
+        meta["isect_offsets"],
+        meta["flatten_ids"],
+        packed=meta["camera_ids"] is not None,
+    )
 
 
 @dataclass
@@ -159,8 +167,10 @@ class SyncFreeDefaultStrategy(DefaultStrategy):
                 state[key] = torch.zeros(n, device=grad.device)
         seen = radii > 0  # [C, N]
         # gsplat's normalisation to [-1, 1] screen space, per axis
-        norm = torch.hypot(grad[..., 0] * (info["width"] / 2.0 * info["n_cameras"]),
-                           grad[..., 1] * (info["height"] / 2.0 * info["n_cameras"]))  # fmt: skip
+        norm = torch.hypot(
+            grad[..., 0] * (info["width"] / 2.0 * info["n_cameras"]),
+            grad[..., 1] * (info["height"] / 2.0 * info["n_cameras"]),
+        )
         state["grad2d"] += (norm * seen).sum(0)
         state["count"] += seen.sum(0)
         if self.refine_scale2d_stop_iter > 0:  # unseen Gaussians count as radius 0: no effect on the max
@@ -221,8 +231,15 @@ class SplatfactoBase(SplatfactoModel):
         return self._get_downscale_factor()
 
     def render(
-        self, crop: Tensor | slice, colors: Tensor, sh_degree: int | None, viewmat: Tensor, K: Tensor, width: int,
-        height: int, with_depth: bool,
+        self,
+        crop: Tensor | slice,
+        colors: Tensor,
+        sh_degree: int | None,
+        viewmat: Tensor,
+        K: Tensor,
+        width: int,
+        height: int,
+        with_depth: bool,
     ) -> tuple[Tensor, Tensor, Tensor | None]:
         """The Gaussians `crop` selects, with `colors` (SH coefficients of `sh_degree`, or RGB when
         None), rendered for one camera (`viewmat [1, 4, 4]` world-to-camera OpenCV, `K [1, 3, 3]`):

@@ -14,8 +14,9 @@ def load_pipeline(
 ) -> tuple[TrainerConfig, Pipeline, int]:
     """`(config, pipeline, step)` of a trained run, in eval mode, from wherever the run folder now is
     (nerfstudio looks for checkpoints relative to the directory training ran in)."""
-    import regsplatfacto.method_configs  # noqa: F401  (registers the methods and torch.load's allow-list)
     from nerfstudio.utils.eval_utils import eval_setup
+
+    import regsplatfacto.method_configs  # noqa: F401  (registers the methods and torch.load's allow-list)
 
     config_path = Path(config_path).resolve()
     if not config_path.is_file():

@@ -101,18 +101,28 @@ def validate(cfg: ValidateStage) -> dict:
         parser = MetricSubmapDataParserConfig(data=s.path).setup()
         train, val = parser.get_dataparser_outputs("train"), parser.get_dataparser_outputs("val")
         cams = train.cameras
-        rows.append({"submap": s.name, "train": len(cams), "eval": len(val.cameras), "width": int(cams.width[0]),
-                     "height": int(cams.height[0]), "lidar_points": len(train.metadata["points3D_xyz"]),
-                     "coloured": bool(len(train.metadata["points3D_rgb"])),
-                     "extent_m": (train.scene_box.aabb[1] - train.scene_box.aabb[0]).tolist(),
-                     "priors": [k for k in ("depth", "normal", "gt_depth")
-                                if train.metadata[f"{k}_filenames"] is not None]})
+        rows.append(
+            {
+                "submap": s.name,
+                "train": len(cams),
+                "eval": len(val.cameras),
+                "width": int(cams.width[0]),
+                "height": int(cams.height[0]),
+                "lidar_points": len(train.metadata["points3D_xyz"]),
+                "coloured": bool(len(train.metadata["points3D_rgb"])),
+                "extent_m": (train.scene_box.aabb[1] - train.scene_box.aabb[0]).tolist(),
+                "priors": [k for k in ("depth", "normal", "gt_depth") if train.metadata[f"{k}_filenames"] is not None],
+            }
+        )
     queries = None
     if (cfg.map / "queries.json").is_file():
         qs = load_queries(cfg.map, submaps=submaps)
         kinds = sorted({q.revisit for q in qs})
-        queries = {"count": len(qs), "by_revisit": {k: sum(q.revisit == k for q in qs) for k in kinds},
-                   "hard_negatives": sum(not q.relevant_submaps for q in qs)}
+        queries = {
+            "count": len(qs),
+            "by_revisit": {k: sum(q.revisit == k for q in qs) for k in kinds},
+            "hard_negatives": sum(not q.relevant_submaps for q in qs),
+        }
     return {"submaps": rows, "queries": queries}
 
 
@@ -178,8 +188,9 @@ def mvs(cfg: MVSStage, on_frame: Callable[[Path, str], None] = lambda submap, na
         from reloc.mvs.mvsanywhere import MVSAnywhereBackend
 
         backend = MVSAnywhereBackend(checkpoint=cfg.mvsa_checkpoint, config_file=cfg.mvsa_config)
-    config = MVSPipelineConfig(cfg.views, cfg.filter if cfg.consistency else None, cfg.planes if cfg.fill else None,
-                               cfg.overwrite)
+    config = MVSPipelineConfig(
+        cfg.views, cfg.filter if cfg.consistency else None, cfg.planes if cfg.fill else None, cfg.overwrite
+    )
     summaries = [run_submap(d, backend, config, on_frame=lambda name, d=d: on_frame(d, name)) for d in dirs]
     report = {"backend": backend.name, "map": str(cfg.map), "submaps": summaries}
     total = {"filtered": DepthErrors(), "unfiltered": DepthErrors()}
@@ -213,8 +224,17 @@ class TrainStage:
 
 def ns_train_argv(cfg: TrainStage) -> list[str]:
     """ns-train's arguments (after the program name) for `cfg`."""
-    return [cfg.method, "--output-dir", str(cfg.output_dir), "--machine.device-type", cfg.device,
-            *cfg.schedule.ns_train_args(), "metric-submap", "--data", str(cfg.data)]
+    return [
+        cfg.method,
+        "--output-dir",
+        str(cfg.output_dir),
+        "--machine.device-type",
+        cfg.device,
+        *cfg.schedule.ns_train_args(),
+        "metric-submap",
+        "--data",
+        str(cfg.data),
+    ]
 
 
 def latest_run(output_dir: Path, submap: str, method: str) -> Path | None:
@@ -228,8 +248,10 @@ def _console_script(name: str) -> str:
     here = Path(sys.executable).parent / name
     found = str(here) if here.is_file() else shutil.which(name)
     if found is None:
-        raise StageError(f"`{name}` is not installed next to {sys.executable} nor on PATH; install the package "
-                         "(scripts/setup_env.sh)")
+        raise StageError(
+            f"`{name}` is not installed next to {sys.executable} nor on PATH; install the package "
+            "(scripts/setup_env.sh)"
+        )
     return found
 
 
@@ -358,8 +380,15 @@ def retrieve(cfg: RetrieveStage) -> dict:
     queries = load_queries(cfg.map, cfg.queries, submaps=load_map(cfg.map))
     descriptor = make_descriptor(frames.meta["descriptor"], cfg.weights, cfg.device)
     results = retrieve_queries(frames, descriptor, queries, cfg.top_frames, cfg.top_submaps)
-    out = {**summarise(results, frames.meta["submaps"]), "descriptor": frames.meta["descriptor"], "index": str(folder),
-           "map": str(cfg.map), "top_frames": cfg.top_frames, "top_submaps": cfg.top_submaps, "queries": results}
+    out = {
+        **summarise(results, frames.meta["submaps"]),
+        "descriptor": frames.meta["descriptor"],
+        "index": str(folder),
+        "map": str(cfg.map),
+        "top_frames": cfg.top_frames,
+        "top_submaps": cfg.top_submaps,
+        "queries": results,
+    }
     _write_json(cfg.out, out)
     return out
 
@@ -400,11 +429,24 @@ def sixdgs(cfg: SixDGSStage) -> dict:
     views = views_from_submap(Path(data))
     backbone = make_backbone(cfg.model.backbone, cfg.model.short_side, cfg.weights, cfg.device)
     out = cfg.out or sixdgs_path(cfg.run, cfg.model.backbone)
-    model = train_sixdgs(scene, views, backbone, out, cfg.model, cfg.train, cfg.device,
-                         source={"run_config": str(Path(cfg.run).resolve()), "checkpoint_step": step})
-    return {"out": out, "submap": Path(data).name, "rays": int(model.ray_origins.shape[0]),
-            "casting_gaussians": int(model.ray_gaussian.unique().numel()), "gaussians": len(scene),
-            "keyframes": len(views.names)}
+    model = train_sixdgs(
+        scene,
+        views,
+        backbone,
+        out,
+        cfg.model,
+        cfg.train,
+        cfg.device,
+        source={"run_config": str(Path(cfg.run).resolve()), "checkpoint_step": step},
+    )
+    return {
+        "out": out,
+        "submap": Path(data).name,
+        "rays": int(model.ray_origins.shape[0]),
+        "casting_gaussians": int(model.ray_gaussian.unique().numel()),
+        "gaussians": len(scene),
+        "keyframes": len(views.names),
+    }
 
 
 # --- evaluation ------------------------------------------------------------------------------------

@@ -56,8 +56,18 @@ class Schedule:
 
     def ns_train_args(self) -> list[str]:
         """ns-train's trainer and model options for this schedule (no evaluation during training)."""
-        args = ["--vis", "tensorboard", "--max-num-iterations", str(self.steps), "--steps-per-eval-image", "0",
-                "--steps-per-eval-all-images", "0", "--steps-per-eval-batch", "0"]
+        args = [
+            "--vis",
+            "tensorboard",
+            "--max-num-iterations",
+            str(self.steps),
+            "--steps-per-eval-image",
+            "0",
+            "--steps-per-eval-all-images",
+            "0",
+            "--steps-per-eval-batch",
+            "0",
+        ]
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
             if f.name != "steps" and value is not None:
@@ -79,7 +89,9 @@ class Profile:
         """This profile with `steps` training steps (the schedule scaled) and `sixdgs_steps` 6DGS steps;
         None keeps the profile's own count."""
         schedule = self.schedule if steps is None else self.schedule.scaled(steps)
-        train = self.sixdgs_train if sixdgs_steps is None else dataclasses.replace(self.sixdgs_train, steps=sixdgs_steps)
+        train = (
+            self.sixdgs_train if sixdgs_steps is None else dataclasses.replace(self.sixdgs_train, steps=sixdgs_steps)
+        )
         return dataclasses.replace(self, schedule=schedule, sixdgs_train=train)
 
 
@@ -90,8 +102,16 @@ PROFILES: dict[str, Profile] = {
     # 20k steps, scaled), and a smaller 6DGS module: 20 Ellicell cells instead of 50 keep the demo's
     # evaluation at ~2.7 min instead of ~5.7 min (docs/results.md compares the two).
     "cpu": Profile(
-        Schedule(steps=300, num_downscales=0, warmup_length=60, refine_every=30, sh_degree_interval=60,
-                 chamfer_start=30, chamfer_end=120, num_random=20000),
+        Schedule(
+            steps=300,
+            num_downscales=0,
+            warmup_length=60,
+            refine_every=30,
+            sh_degree_interval=60,
+            chamfer_start=30,
+            chamfer_end=120,
+            num_random=20000,
+        ),
         SixDGSConfig(width=128, short_side=192, rays=RayConfig(cells=20, max_gaussians=800)),
         TrainConfig(steps=200, batch=4),
     ),

@@ -76,8 +76,9 @@ def yaw_pitch_roll_matrix(yaw: float, pitch: float, roll: float) -> np.ndarray:
     return Rz @ Ry @ Rx
 
 
-def project_points(points: np.ndarray, c2w_cv: np.ndarray, K: np.ndarray, width: int, height: int,
-                   near: float = 0.1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def project_points(
+    points: np.ndarray, c2w_cv: np.ndarray, K: np.ndarray, width: int, height: int, near: float = 0.1
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """`(inside [N] bool, u [N], v [N], z [N])`: pixel coordinates and z-depth of world points
     `[N, 3]` in a camera (camera-to-world, OpenCV axes); inside = in front (z > near) and in the image.
     u, v are -1 behind the camera."""
@@ -117,8 +118,11 @@ def points_from_depth(depth: Tensor, K: Tensor) -> Tensor:
     """Camera-frame points `[H, W, 3]` (OpenCV) from z-depth `[H, W, 1]` and intrinsics `K [3, 3]`;
     pixel centres at +0.5."""
     h, w = depth.shape[:2]
-    v, u = torch.meshgrid(torch.arange(h, device=depth.device, dtype=depth.dtype) + 0.5,
-                          torch.arange(w, device=depth.device, dtype=depth.dtype) + 0.5, indexing="ij")  # fmt: skip
+    v, u = torch.meshgrid(
+        torch.arange(h, device=depth.device, dtype=depth.dtype) + 0.5,
+        torch.arange(w, device=depth.device, dtype=depth.dtype) + 0.5,
+        indexing="ij",
+    )
     z = depth[..., 0]
     return torch.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], dim=-1)
 

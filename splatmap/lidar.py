@@ -65,10 +65,14 @@ class LidarCloud:
                 break
             size *= 2.0
         self.coarse_bound = float(np.sqrt(3.0) * size)
-        return {"lo": torch.as_tensor(lo, dtype=dtype, device=device), "fine": fine,
-                "dims": torch.as_tensor(dims, device=device), "band": torch.as_tensor(band, device=device),
-                "cand": torch.as_tensor(cand, dtype=torch.int32, device=device),
-                "coarse": torch.as_tensor(np.sort(first), device=device)}  # fmt: skip
+        return {
+            "lo": torch.as_tensor(lo, dtype=dtype, device=device),
+            "fine": fine,
+            "dims": torch.as_tensor(dims, device=device),
+            "band": torch.as_tensor(band, device=device),
+            "cand": torch.as_tensor(cand, dtype=torch.int32, device=device),
+            "coarse": torch.as_tensor(np.sort(first), device=device),
+        }
 
     def _grid_nearest(self, q: Tensor, chunk: int = 16384, seeds: int = 4) -> Tensor:
         """Indices `[M]` into the cloud of the matches of `q [M, 3]` (see the class docstring)."""

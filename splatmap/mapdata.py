@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from splatmap.submap import Intrinsics, SubmapFormatError, parse_intrinsics
 from splatmap.camera import rotation_error
+from splatmap.submap import Intrinsics, SubmapFormatError, parse_intrinsics
 
 
 @dataclass(frozen=True)
@@ -91,9 +91,16 @@ def load_queries(root: Path, path: Path | None = None, submaps: list[SubmapEntry
         if known is not None and not set(relevant) <= known:
             raise SubmapFormatError(f"{where}: relevant submaps {sorted(set(relevant) - known)} are not in map.json")
         depth = q.get("gt_depth_file_path")
-        queries.append(Query(
-            name=q.get("name", Path(q["file_path"]).stem), image_path=image, intrinsics=parse_intrinsics(q, None, where),
-            c2w_gl_world=_rigid(q["transform_matrix"], f"{where} transform_matrix"), relevant_submaps=relevant,
-            revisit=q.get("revisit", ""), timestamp=q.get("timestamp"), gt_depth_path=root / depth if depth else None,
-        ))  # fmt: skip
+        queries.append(
+            Query(
+                name=q.get("name", Path(q["file_path"]).stem),
+                image_path=image,
+                intrinsics=parse_intrinsics(q, None, where),
+                c2w_gl_world=_rigid(q["transform_matrix"], f"{where} transform_matrix"),
+                relevant_submaps=relevant,
+                revisit=q.get("revisit", ""),
+                timestamp=q.get("timestamp"),
+                gt_depth_path=root / depth if depth else None,
+            )
+        )
     return queries

@@ -7,13 +7,12 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 from PIL import Image
 
-from splatmap.ply import read_points_ply
 from splatmap.camera import rotation_error
+from splatmap.ply import read_points_ply
 
 TRANSFORMS = "transforms.json"
 
@@ -46,10 +45,10 @@ class Keyframe:
     image_path: Path
     c2w_gl: np.ndarray  # [4, 4] camera-to-submap, OpenGL camera axes
     intrinsics: Intrinsics
-    depth_path: Optional[Path] = None  # MVS depth prior (metres, z-depth), written by reloc-mvs
-    normal_path: Optional[Path] = None  # MVS normal prior
-    gt_depth_path: Optional[Path] = None  # synthetic worlds: exact z-depth, metres, OpenCV camera
-    timestamp: Optional[float] = None  # seconds
+    depth_path: Path | None = None  # MVS depth prior (metres, z-depth), written by reloc-mvs
+    normal_path: Path | None = None  # MVS normal prior
+    gt_depth_path: Path | None = None  # synthetic worlds: exact z-depth, metres, OpenCV camera
+    timestamp: float | None = None  # seconds
 
 
 @dataclass(frozen=True)
@@ -60,26 +59,29 @@ class Submap:
     meta: dict  # the parsed transforms.json
 
 
-def parse_intrinsics(entry: dict, fallback: Optional[Intrinsics], where: str) -> Intrinsics:
+def parse_intrinsics(entry: dict, fallback: Intrinsics | None, where: str) -> Intrinsics:
     keys = ("fl_x", "fl_y", "cx", "cy", "w", "h")
     if fallback is None and not all(k in entry for k in keys):
         missing = [k for k in keys if k not in entry]
         raise SubmapFormatError(f"{where}: intrinsics incomplete, missing {missing}")
     base = fallback.to_json() if fallback is not None else {}
     vals = {k: entry.get(k, base.get(k)) for k in keys}
-    intr = Intrinsics(float(vals["fl_x"]), float(vals["fl_y"]), float(vals["cx"]), float(vals["cy"]),
-                      int(vals["w"]), int(vals["h"]))  # fmt: skip
+    intr = Intrinsics(
+        float(vals["fl_x"]), float(vals["fl_y"]), float(vals["cx"]), float(vals["cy"]), int(vals["w"]), int(vals["h"])
+    )
     if not (intr.fx > 0 and intr.fy > 0 and intr.width > 0 and intr.height > 0):
         raise SubmapFormatError(f"{where}: intrinsics must be positive, got {intr}")
     camera_model = entry.get("camera_model", "PINHOLE")
     distortion = [entry.get(k, 0.0) for k in ("k1", "k2", "k3", "k4", "p1", "p2")]
     if camera_model not in ("PINHOLE", "OPENCV") or any(float(d) != 0.0 for d in distortion):
-        raise SubmapFormatError(f"{where}: only undistorted pinhole cameras are supported (camera_model "
-                                f"{camera_model!r}, distortion {distortion}); undistort the images first")  # fmt: skip
+        raise SubmapFormatError(
+            f"{where}: only undistorted pinhole cameras are supported (camera_model "
+            f"{camera_model!r}, distortion {distortion}); undistort the images first"
+        )
     return intr
 
 
-def _optional_file(root: Path, frame: dict, key: str, where: str) -> Optional[Path]:
+def _optional_file(root: Path, frame: dict, key: str, where: str) -> Path | None:
     if key not in frame:
         return None
     path = root / frame[key]
@@ -147,13 +149,18 @@ def load_submap(root: Path, check_images: bool = True) -> Submap:
         image_path = root / frame["file_path"]
         if check_images:
             check_image(image_path, intr, where)
-        keyframes.append(Keyframe(
-            name=Path(frame["file_path"]).stem, image_path=image_path, c2w_gl=c2w, intrinsics=intr,
-            depth_path=_optional_file(root, frame, "depth_file_path", where),
-            normal_path=_optional_file(root, frame, "normal_file_path", where),
-            gt_depth_path=_optional_file(root, frame, "gt_depth_file_path", where),
-            timestamp=frame.get("timestamp"),
-        ))  # fmt: skip
+        keyframes.append(
+            Keyframe(
+                name=Path(frame["file_path"]).stem,
+                image_path=image_path,
+                c2w_gl=c2w,
+                intrinsics=intr,
+                depth_path=_optional_file(root, frame, "depth_file_path", where),
+                normal_path=_optional_file(root, frame, "normal_file_path", where),
+                gt_depth_path=_optional_file(root, frame, "gt_depth_file_path", where),
+                timestamp=frame.get("timestamp"),
+            )
+        )
     return Submap(root, keyframes, lidar_path, meta)
 
 

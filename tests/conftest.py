@@ -13,23 +13,31 @@ if os.environ.get("RELOC_TEST_CUDA") != "1":  # tests/cuda need the GPU: RELOC_T
 THREADS = max(1, (os.cpu_count() or 1) // int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")))
 os.environ.setdefault("OMP_NUM_THREADS", str(THREADS))
 
-import json  # noqa: E402
-import shutil  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-from concurrent.futures import ThreadPoolExecutor  # noqa: E402
-from pathlib import Path  # noqa: E402
+import json
+import shutil
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-import torch  # noqa: E402
-from filelock import FileLock  # noqa: E402
+import numpy as np
+import pytest
+import torch
+from filelock import FileLock
 
-from reloc.pipeline import TrainStage, latest_run, ns_train_argv  # noqa: E402
-from reloc.presets import Schedule  # noqa: E402
+from reloc.pipeline import TrainStage, latest_run, ns_train_argv
+from reloc.presets import Schedule
 
-TRAIN_SCHEDULE = Schedule(steps=200, num_downscales=0, warmup_length=50, refine_every=25, sh_degree_interval=50,
-                          chamfer_start=20, chamfer_end=80, num_random=20000)
+TRAIN_SCHEDULE = Schedule(
+    steps=200,
+    num_downscales=0,
+    warmup_length=50,
+    refine_every=25,
+    sh_degree_interval=50,
+    chamfer_start=20,
+    chamfer_end=80,
+    num_random=20000,
+)
 """The tests' training schedule: the `cpu` profile's (full resolution, 20,000 random Gaussians, the
 Chamfer ramp over 10 %–40 % of the steps) with densification and SH growth every quarter of 200
 steps instead of every fifth. The profile itself scaled to 200 steps leaves the photometric
@@ -60,8 +68,9 @@ def _seed():
 def _synth(preset: str, tmp_path_factory) -> Path:
     """A world of `preset`, generated through the real console entry point."""
     out = tmp_path_factory.mktemp("worlds") / preset
-    subprocess.run([sys.executable, "-m", "reloc.cli.synth", preset, "--out", str(out)], check=True,
-                   capture_output=True)  # fmt: skip
+    subprocess.run(
+        [sys.executable, "-m", "reloc.cli.synth", preset, "--out", str(out)], check=True, capture_output=True
+    )
     return out
 
 
@@ -86,11 +95,12 @@ def train_runs(methods, world: Path, out: Path) -> dict[str, Path]:
 
     def train(method: str) -> subprocess.CompletedProcess:
         argv = ns_train_argv(TrainStage(method, world / "submap_001", out, TRAIN_SCHEDULE))
-        return subprocess.run([str(Path(sys.executable).parent / "ns-train"), *argv], capture_output=True, text=True,
-                              env=env)
+        return subprocess.run(
+            [str(Path(sys.executable).parent / "ns-train"), *argv], capture_output=True, text=True, env=env
+        )
 
     with ThreadPoolExecutor(max_workers=2) as pool:
-        procs = dict(zip(methods, pool.map(train, methods)))
+        procs = dict(zip(methods, pool.map(train, methods), strict=True))
     for method, proc in procs.items():
         assert proc.returncode == 0, (method, proc.stdout[-3000:] + proc.stderr[-3000:])
     return {m: latest_run(out, "submap_001", m) for m in methods}

@@ -15,8 +15,9 @@ def gsplat_projection(means, quats, scales, viewmats, Ks, width, height, antiali
     return _fully_fused_projection(means, covars, viewmats, Ks, width, height, calc_compensations=antialiased)
 
 
-def naive_render(means, quats, scales, opacities, colors, viewmat, K, width, height, sh_degree=None,
-                 background=None, tile_size=16):  # fmt: skip
+def naive_render(
+    means, quats, scales, opacities, colors, viewmat, K, width, height, sh_degree=None, background=None, tile_size=16
+):
     """RGB (+ expected depth as the last channel) and alpha images `[H, W, D+1]`, `[H, W]` of one camera."""
     radii, m2d, depths, conics, _ = gsplat_projection(means, quats, scales, viewmat[None], K[None], width, height)
     radii, m2d, depths, conics = radii[0], m2d[0], depths[0], conics[0]

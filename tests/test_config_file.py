@@ -13,8 +13,7 @@ import tyro
 from reloc.cli.config_file import ConfigFileError, cli, config_args
 from reloc.cli.demo import DemoCommand, eval_config, train_stage
 from reloc.eval.localize import EvalConfig
-from reloc.pipeline import EvalStage
-from reloc.pipeline import ns_train_argv
+from reloc.pipeline import EvalStage, ns_train_argv
 from reloc.pose.sixdgs import SixDGSConfig
 from reloc.presets import PROFILES, Schedule
 
@@ -24,9 +23,11 @@ EVAL_REQUIRED = ["--map", "m", "--retrieval", "r.json", "--runs", "runs", "--out
 
 def test_a_file_reads_as_its_options_and_flags_override_it(tmp_path):
     path = tmp_path / "c.yaml"
-    path.write_text("variants: [regsplatfacto]\nrecon: null\npanels: 0\n"
-                    "eval:\n  methods: [pnp, pnp-refined]\n  train_missing: true\n  top-k: 5\n"
-                    "  refine: {rounds: 7}\n  sixdgs: {rays: {cells: 12}}\n")  # fmt: skip
+    path.write_text(
+        "variants: [regsplatfacto]\nrecon: null\npanels: 0\n"
+        "eval:\n  methods: [pnp, pnp-refined]\n  train_missing: true\n  top-k: 5\n"
+        "  refine: {rounds: 7}\n  sixdgs: {rays: {cells: 12}}\n"
+    )
     cmd = cli(EvalStage, "", ["--config", str(path), *EVAL_REQUIRED, "--eval.top-k", "2"])
     assert cmd.variants == ["regsplatfacto"] and cmd.recon is None and cmd.panels == 0
     e = cmd.eval
@@ -41,12 +42,14 @@ def test_a_file_reads_as_its_options_and_flags_override_it(tmp_path):
 
 @pytest.mark.parametrize(
     "text, message",
-    [("eval:\n  top_kk: 2\n", r"`eval.top-kk` is not an option here; the options at eval are \[.*'top-k'"),
-     ("topk: 2\n", r"`topk` is not an option here; the options at the top level are \[.*'eval'"),
-     ("panels: {a: 1}\n", r"`panels` takes a value, not a mapping"),
-     ("- panels\n", r"holds a list, not a mapping"),
-     ("panels: [1\n", r"not valid YAML")],
-)  # fmt: skip
+    [
+        ("eval:\n  top_kk: 2\n", r"`eval.top-kk` is not an option here; the options at eval are \[.*'top-k'"),
+        ("topk: 2\n", r"`topk` is not an option here; the options at the top level are \[.*'eval'"),
+        ("panels: {a: 1}\n", r"`panels` takes a value, not a mapping"),
+        ("- panels\n", r"holds a list, not a mapping"),
+        ("panels: [1\n", r"not valid YAML"),
+    ],
+)
 def test_bad_files_name_the_file_and_the_key(tmp_path, text, message):
     path = tmp_path / "bad.yaml"
     path.write_text(text)
@@ -75,7 +78,9 @@ def test_demo_configs_give_commands_their_stages_accept(name, tmp_path):
     assert cmd != DemoCommand(), f"{name} changes nothing"
     steps = cmd.settings().schedule.steps
     for method in cmd.methods:
-        trainer = _ns_train_config(ns_train_argv(train_stage(cmd, method, tmp_path / "submap", tmp_path / "runs", "cpu")))
+        trainer = _ns_train_config(
+            ns_train_argv(train_stage(cmd, method, tmp_path / "submap", tmp_path / "runs", "cpu"))
+        )
         assert trainer.method_name == method and trainer.max_num_iterations == steps
         model = trainer.pipeline.model
         assert trainer.pipeline.datamanager.dataparser.data == tmp_path / "submap"
@@ -90,26 +95,72 @@ def test_demo_configs_give_commands_their_stages_accept(name, tmp_path):
 
 # The demo's ns-train and reloc-eval options before the profiles existed (its `train_args(steps,
 # "scaled")` and `sixdgs_args(steps, "cpu")`): the `cpu` profile must train and evaluate exactly so.
-TRAINER = ["--vis", "tensorboard", "--max-num-iterations", "{steps}", "--steps-per-eval-image", "0",
-           "--steps-per-eval-all-images", "0", "--steps-per-eval-batch", "0"]
-SCALED = [*TRAINER, "--pipeline.model.num-downscales", "0", "--pipeline.model.warmup-length", "{fifth}",
-          "--pipeline.model.refine-every", "{refine}", "--pipeline.model.sh-degree-interval", "{fifth}",
-          "--pipeline.model.chamfer-start", "{tenth}", "--pipeline.model.chamfer-end", "{two_fifths}",
-          "--pipeline.model.num-random", "20000"]
-CPU_SIXDGS = ["--eval.sixdgs.width", "128", "--eval.sixdgs.rays.cells", "20", "--eval.sixdgs.rays.max-gaussians",
-              "800", "--eval.sixdgs.short-side", "192", "--eval.sixdgs-train.batch", "4"]
+TRAINER = [
+    "--vis",
+    "tensorboard",
+    "--max-num-iterations",
+    "{steps}",
+    "--steps-per-eval-image",
+    "0",
+    "--steps-per-eval-all-images",
+    "0",
+    "--steps-per-eval-batch",
+    "0",
+]
+SCALED = [
+    *TRAINER,
+    "--pipeline.model.num-downscales",
+    "0",
+    "--pipeline.model.warmup-length",
+    "{fifth}",
+    "--pipeline.model.refine-every",
+    "{refine}",
+    "--pipeline.model.sh-degree-interval",
+    "{fifth}",
+    "--pipeline.model.chamfer-start",
+    "{tenth}",
+    "--pipeline.model.chamfer-end",
+    "{two_fifths}",
+    "--pipeline.model.num-random",
+    "20000",
+]
+CPU_SIXDGS = [
+    "--eval.sixdgs.width",
+    "128",
+    "--eval.sixdgs.rays.cells",
+    "20",
+    "--eval.sixdgs.rays.max-gaussians",
+    "800",
+    "--eval.sixdgs.short-side",
+    "192",
+    "--eval.sixdgs-train.batch",
+    "4",
+]
 
 
 @pytest.mark.parametrize("steps", [300, 200, 40, 7])
 def test_the_cpu_profile_is_the_demos_schedule_at_any_step_count(steps):
-    values = {"steps": steps, "fifth": steps // 5, "tenth": steps // 10, "refine": max(1, steps // 10), "two_fifths": 2 * steps // 5}
+    values = {
+        "steps": steps,
+        "fifth": steps // 5,
+        "tenth": steps // 10,
+        "refine": max(1, steps // 10),
+        "two_fifths": 2 * steps // 5,
+    }
     schedule = PROFILES["cpu"].at(steps).schedule
     assert schedule.ns_train_args() == [a.format(**values) for a in SCALED]
     assert PROFILES["cpu"].schedule.steps == 300 and PROFILES["cpu"].at().schedule == PROFILES["cpu"].schedule
     # ns-train reads every field of the schedule into its model config.
     model = _ns_train_config(["regsplatfacto", *schedule.ns_train_args()]).pipeline.model
-    for f in ("num_downscales", "warmup_length", "refine_every", "sh_degree_interval", "chamfer_start", "chamfer_end",
-              "num_random"):
+    for f in (
+        "num_downscales",
+        "warmup_length",
+        "refine_every",
+        "sh_degree_interval",
+        "chamfer_start",
+        "chamfer_end",
+        "num_random",
+    ):
         assert getattr(model, f) == getattr(schedule, f), f
 
 
@@ -118,16 +169,35 @@ def test_the_paper_profile_keeps_the_methods_own_schedule_and_6dgs():
     assert paper.schedule == Schedule(steps=20000) and paper.schedule.scaled(1000) == Schedule(steps=1000)
     assert paper.schedule.ns_train_args() == [a.format(steps=20000) for a in TRAINER]
     trainer = _ns_train_config(["regsplatfacto", *paper.schedule.ns_train_args()])
-    assert trainer == _ns_train_config(["regsplatfacto", "--vis", "tensorboard", "--steps-per-eval-image", "0",
-                                        "--steps-per-eval-all-images", "0", "--steps-per-eval-batch", "0"])
+    assert trainer == _ns_train_config(
+        [
+            "regsplatfacto",
+            "--vis",
+            "tensorboard",
+            "--steps-per-eval-image",
+            "0",
+            "--steps-per-eval-all-images",
+            "0",
+            "--steps-per-eval-batch",
+            "0",
+        ]
+    )
     assert paper.sixdgs == SixDGSConfig() and paper.at(sixdgs_steps=300).sixdgs_train.steps == 300
     assert paper.sixdgs_train.steps == 1500  # the paper's
 
 
 def test_the_demos_6dgs_is_the_cpu_profiles():
     cmd = DemoCommand(sixdgs_steps=10, top_k=2)
-    old = ["--eval.top-k", "2", "--eval.device", "cpu", "--eval.train-missing", "--eval.sixdgs-train.steps", "10",
-           *CPU_SIXDGS]
+    old = [
+        "--eval.top-k",
+        "2",
+        "--eval.device",
+        "cpu",
+        "--eval.train-missing",
+        "--eval.sixdgs-train.steps",
+        "10",
+        *CPU_SIXDGS,
+    ]
     assert eval_config(cmd, "cpu") == tyro.cli(EvalStage, args=[*EVAL_REQUIRED, *old]).eval
     assert DemoCommand().settings().sixdgs_train.steps == 200  # the demo's default
 

@@ -15,7 +15,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from rich.console import Console
 
 from reloc.cli import demo
@@ -32,8 +31,12 @@ ENV = dict(os.environ, TORCH_COMPILE_DISABLE="1", COLUMNS="200")
 
 def test_pick_submaps_and_eval_subset(tmp_path):
     queries = tmp_path / "queries.json"
-    rows = [{"name": "a", "relevant_submaps": ["s1"]}, {"name": "b", "relevant_submaps": ["s2", "s1"]},
-            {"name": "c", "relevant_submaps": ["s2"]}, {"name": "d", "relevant_submaps": []}]
+    rows = [
+        {"name": "a", "relevant_submaps": ["s1"]},
+        {"name": "b", "relevant_submaps": ["s2", "s1"]},
+        {"name": "c", "relevant_submaps": ["s2"]},
+        {"name": "d", "relevant_submaps": []},
+    ]
     queries.write_text(json.dumps({"frame": "world", "queries": rows}))
     assert pick_submaps(queries) == ["s1"]  # 2 votes each: the tie goes to the first name
     assert pick_submaps(queries, 2) == ["s1", "s2"]
@@ -62,12 +65,31 @@ def test_demo_end_to_end(shared_runs, tiny_world, tmp_path, monkeypatch, capsys)
     out = tmp_path / "demo"
     photo = shared_runs[1]["regsplatfacto-photo"].parent
     shutil.copytree(photo, out / "runs" / "submap_001" / "regsplatfacto-photo" / photo.name)
-    args = ["--out", str(out), "--world", str(world), "--submaps", "submap_001", "--steps", "40",
-            "--sixdgs-steps", "10", "--panels", "1"]
+    args = [
+        "--out",
+        str(out),
+        "--world",
+        str(world),
+        "--submaps",
+        "submap_001",
+        "--steps",
+        "40",
+        "--sixdgs-steps",
+        "10",
+        "--panels",
+        "1",
+    ]
     record = run_demo(cli(DemoCommand, "", args), Console())
     assert record["submaps"] == ["submap_001"] and record["steps"] == 40
-    assert set(record["stage_seconds"]) == {"validate", "mvs", "train regsplatfacto submap_001", "recon", "index",
-                                            "retrieve", "eval"}
+    assert set(record["stage_seconds"]) == {
+        "validate",
+        "mvs",
+        "train regsplatfacto submap_001",
+        "recon",
+        "index",
+        "retrieve",
+        "eval",
+    }
     assert (world / "submap_001" / "mvs").is_dir()
     (trained,) = (out / "runs" / "submap_001" / "regsplatfacto").glob("*/nerfstudio_models/step-000000039.ckpt")
     all_queries = json.loads((world / "queries.json").read_text())["queries"]
@@ -85,7 +107,9 @@ def test_demo_end_to_end(shared_runs, tiny_world, tmp_path, monkeypatch, capsys)
     demo.main()
     printed = capsys.readouterr().out
     assert set(json.loads((out / "demo.json").read_text())["stage_seconds"]) == {"validate", "eval"}
-    assert f"{len(expected)} queries, top-3 retrieved submaps" in printed and "train regsplatfacto submap_001" in printed
+    assert (
+        f"{len(expected)} queries, top-3 retrieved submaps" in printed and "train regsplatfacto submap_001" in printed
+    )
     assert json.loads((out / "eval" / "summary.json").read_text())["recall"] == summary["recall"]
 
 
@@ -93,9 +117,20 @@ def test_stages_in_process_write_what_their_commands_write(tiny_world, tmp_path)
     """`index` and `retrieve` called after each other in one process give the files that
     `reloc-index` and `reloc-retrieve`, each in a fresh process, give (timings aside)."""
     cli_index, cli_ret = tmp_path / "cli_index", tmp_path / "cli.json"
-    for argv in (["reloc-index", "--map", str(tiny_world), "--descriptor", "gist", "--out", str(cli_index)],
-                 ["reloc-retrieve", "--map", str(tiny_world), "--queries", str(tiny_world / "queries.json"),
-                  "--index", str(cli_index), "--out", str(cli_ret)]):
+    for argv in (
+        ["reloc-index", "--map", str(tiny_world), "--descriptor", "gist", "--out", str(cli_index)],
+        [
+            "reloc-retrieve",
+            "--map",
+            str(tiny_world),
+            "--queries",
+            str(tiny_world / "queries.json"),
+            "--index",
+            str(cli_index),
+            "--out",
+            str(cli_ret),
+        ],
+    ):
         proc = subprocess.run([str(BIN / argv[0]), *argv[1:]], capture_output=True, text=True, env=ENV)
         assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     out, meta = index(IndexStage(tiny_world, "gist", out=tmp_path / "index"))
@@ -124,22 +159,67 @@ def test_reloc_eval_end_to_end(shared_runs, tmp_path):
     recon_results = recon(ReconStage([runs["regsplatfacto"], runs["regsplatfacto-photo"]], tmp_path / "recon.json"))
     recon_file = tmp_path / "recon.json"
     ret = tmp_path / "retrieval.json"
-    for cmd in (["reloc-index", "--map", str(world), "--descriptor", "gist", "--out", str(tmp_path / "index")],
-                ["reloc-retrieve", "--map", str(world), "--queries", str(world / "queries.json"), "--index",
-                 str(tmp_path / "index"), "--out", str(ret)]):
+    for cmd in (
+        ["reloc-index", "--map", str(world), "--descriptor", "gist", "--out", str(tmp_path / "index")],
+        [
+            "reloc-retrieve",
+            "--map",
+            str(world),
+            "--queries",
+            str(world / "queries.json"),
+            "--index",
+            str(tmp_path / "index"),
+            "--out",
+            str(ret),
+        ],
+    ):
         proc = subprocess.run([str(BIN / cmd[0]), *cmd[1:]], capture_output=True, text=True, env=ENV)
         assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     out = tmp_path / "eval"
-    cmd = [str(BIN / "reloc-eval"), "--map", str(world), "--retrieval", str(ret), "--runs", str(outputs),
-           "--out", str(out), "--variants", "regsplatfacto", "regsplatfacto-photo", "--eval.top-k", "2",
-           "--eval.train-missing", "--eval.sixdgs.short-side", "128", "--eval.sixdgs.width", "64",
-           "--eval.sixdgs.rays.cells", "12", "--eval.sixdgs.rays.max-gaussians", "200",
-           "--eval.sixdgs-train.steps", "10", "--recon", str(recon_file), "--panels", "2",
-           "--eval.methods", *METHODS]
+    cmd = [
+        str(BIN / "reloc-eval"),
+        "--map",
+        str(world),
+        "--retrieval",
+        str(ret),
+        "--runs",
+        str(outputs),
+        "--out",
+        str(out),
+        "--variants",
+        "regsplatfacto",
+        "regsplatfacto-photo",
+        "--eval.top-k",
+        "2",
+        "--eval.train-missing",
+        "--eval.sixdgs.short-side",
+        "128",
+        "--eval.sixdgs.width",
+        "64",
+        "--eval.sixdgs.rays.cells",
+        "12",
+        "--eval.sixdgs.rays.max-gaussians",
+        "200",
+        "--eval.sixdgs-train.steps",
+        "10",
+        "--recon",
+        str(recon_file),
+        "--panels",
+        "2",
+        "--eval.methods",
+        *METHODS,
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=ENV)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    for name in ("summary.json", "per_query.csv", "report.md", "pose_errors_per_rank.png", "results.jsonl",
-                 "table_i.png", "psnr_vs_chamfer.png"):
+    for name in (
+        "summary.json",
+        "per_query.csv",
+        "report.md",
+        "pose_errors_per_rank.png",
+        "results.jsonl",
+        "table_i.png",
+        "psnr_vs_chamfer.png",
+    ):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     n_queries = len(json.loads((world / "queries.json").read_text())["queries"])
     lines = (out / "results.jsonl").read_text().splitlines()
@@ -168,7 +248,7 @@ def test_reloc_eval_end_to_end(shared_runs, tmp_path):
         if not method.endswith("-refined"):
             continue
         coarse_rows = records[(variant, method.removesuffix("-refined"), query)]["candidates"]
-        for refined, coarse in zip(r["candidates"], coarse_rows):
+        for refined, coarse in zip(r["candidates"], coarse_rows, strict=True):
             assert refined["ok"] == coarse["ok"]
             if refined["ok"] and not any(step["verified"] for step in refined["refine"]):
                 assert refined["c2w_cv"] == coarse["c2w_cv"] and refined["confidence"] == coarse["confidence"]

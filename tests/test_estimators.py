@@ -9,16 +9,15 @@ import json
 import numpy as np
 import pytest
 
-from splatmap.camera import c2w_cv_from_gl, invert_rigid, rigid, rotation_angle_deg, yaw_pitch_roll_matrix
-from splatmap.mapdata import load_map, load_queries
 from reloc.eval.localize import DEFAULT_METHODS, METHODS, EvalConfig, evaluate
 from reloc.eval.report import summarise
 from reloc.pose.estimator import Candidate, PoseResult, QueryImage
-from reloc.pose.estimators import (ESTIMATORS, EstimatorContext, PnPEstimator, Refined, SixDGSEstimator,
-                                   make_estimator)
+from reloc.pose.estimators import ESTIMATORS, EstimatorContext, PnPEstimator, Refined, SixDGSEstimator, make_estimator
 from reloc.pose.pnp import PnPConfig
 from reloc.world.config import PRESETS
 from reloc.world.terrain_view import keyframe_in_world, terrain_renderer
+from splatmap.camera import c2w_cv_from_gl, invert_rigid, rigid, rotation_angle_deg, yaw_pitch_roll_matrix
+from splatmap.mapdata import load_map, load_queries
 
 CANDIDATE_FIELDS = {"rank", "submap", "relevant", "ok", "t_err_m", "r_err_deg", "confidence", "ms", "failure", "c2w_cv"}
 
@@ -70,21 +69,27 @@ class WorldSubmaps:
 
 
 def test_registry_resolves_every_method_and_refuses_unknown_ones():
-    assert METHODS == tuple(ESTIMATORS) == ("6dgs-improved", "6dgs-paper", "pnp", "6dgs-improved-refined",
-                                             "pnp-refined")
+    assert (
+        METHODS == tuple(ESTIMATORS) == ("6dgs-improved", "6dgs-paper", "pnp", "6dgs-improved-refined", "pnp-refined")
+    )
     assert DEFAULT_METHODS == ("6dgs-improved", "6dgs-paper", "pnp")
     ctx = EstimatorContext(EvalConfig())
     built = {m: make_estimator(m, ctx) for m in METHODS}
     assert [built[m].mode for m in ("6dgs-improved", "6dgs-paper")] == ["improved", "paper"]
     assert isinstance(built["6dgs-paper"], SixDGSEstimator) and isinstance(built["pnp"], PnPEstimator)
-    for method, base, cls in (("6dgs-improved-refined", "6dgs-improved", SixDGSEstimator),
-                              ("pnp-refined", "pnp", PnPEstimator)):
+    for method, base, cls in (
+        ("6dgs-improved-refined", "6dgs-improved", SixDGSEstimator),
+        ("pnp-refined", "pnp", PnPEstimator),
+    ):
         refined = built[method]
         assert isinstance(refined, Refined) and isinstance(refined.base, cls) and refined.prior_method == base
         assert "refine" in refined.config_fields and refined.base.config_fields < refined.config_fields
     assert all(built[m].prior_method is None and "refine" not in built[m].config_fields for m in DEFAULT_METHODS)
-    with pytest.raises(ValueError, match=r"unknown pose estimation method 'pnp-fine'; registered: \['6dgs-improved', "
-                                         r"'6dgs-paper', 'pnp', '6dgs-improved-refined', 'pnp-refined'\]"):
+    with pytest.raises(
+        ValueError,
+        match=r"unknown pose estimation method 'pnp-fine'; registered: \['6dgs-improved', "
+        r"'6dgs-paper', 'pnp', '6dgs-improved-refined', 'pnp-refined'\]",
+    ):
         make_estimator("pnp-fine", ctx)
 
 
@@ -100,9 +105,13 @@ def _retrieval(world, path, submaps):
     rows = []
     for q in queries:
         ranked = sorted(submaps.entries, key=lambda n: (n not in q.relevant_submaps, n))
-        rows.append({"query": q.name, "top_frames": [],
-                     "candidates": [{"rank": i + 1, "submap": n, "best_frame": "frame_00000"}
-                                    for i, n in enumerate(ranked)]})
+        rows.append(
+            {
+                "query": q.name,
+                "top_frames": [],
+                "candidates": [{"rank": i + 1, "submap": n, "best_frame": "frame_00000"} for i, n in enumerate(ranked)],
+            }
+        )
     path.write_text(json.dumps({"queries": rows}))
     return queries
 
@@ -116,8 +125,11 @@ def test_registered_estimators_run_through_evaluate(tiny_world, tmp_path, monkey
     queries = _retrieval(tiny_world, tmp_path / "retrieval.json", submaps)
     truth = {q.name: c2w_cv_from_gl(q.c2w_gl_world) for q in queries}
     truth_calls, blind_calls = [], []
-    monkeypatch.setitem(ESTIMATORS, "truth", lambda ctx: Counted(
-        lambda name, entry: invert_rigid(entry.T_world_submap) @ truth[name], truth_calls))
+    monkeypatch.setitem(
+        ESTIMATORS,
+        "truth",
+        lambda ctx: Counted(lambda name, entry: invert_rigid(entry.T_world_submap) @ truth[name], truth_calls),
+    )
     monkeypatch.setitem(ESTIMATORS, "blind", lambda ctx: Counted(lambda name, entry: None, blind_calls))
     monkeypatch.setitem(ESTIMATORS, "blind-refined", lambda ctx: Refined(ctx, "blind"))
     top_k = 3
@@ -148,7 +160,7 @@ def test_registered_estimators_run_through_evaluate(tiny_world, tmp_path, monkey
         if r["method"] == "blind-refined":  # its base's failures, and their time
             base = by_key[("blind", r["query"])]["candidates"]
             assert [c["failure"] for c in r["candidates"]] == [c["failure"] for c in base]
-            assert all(c["ms"] >= b["ms"] for c, b in zip(r["candidates"], base) if b["ms"] is not None)
+            assert all(c["ms"] >= b["ms"] for c, b in zip(r["candidates"], base, strict=True) if b["ms"] is not None)
     summary = summarise(records, top_k)
     assert summary["queries"] > 0
     for key in summary["thresholds"]:
@@ -165,8 +177,14 @@ def test_refine_settings_stay_out_of_an_evaluation_that_reads_none(tiny_world, t
     submaps = WorldSubmaps(tiny_world, untrained="")
     _retrieval(tiny_world, tmp_path / "retrieval.json", submaps)
     monkeypatch.setitem(ESTIMATORS, "blind", lambda ctx: Counted(lambda name, entry: None, []))
-    evaluate(tiny_world, tmp_path / "retrieval.json", [], tmp_path / "out", EvalConfig(methods=("blind",), top_k=1),
-             submaps=submaps)
+    evaluate(
+        tiny_world,
+        tmp_path / "retrieval.json",
+        [],
+        tmp_path / "out",
+        EvalConfig(methods=("blind",), top_k=1),
+        submaps=submaps,
+    )
     config = json.loads((tmp_path / "out" / "eval_config.json").read_text())["config"]
     assert "refine" not in config and config["methods"] == ["blind"]
 

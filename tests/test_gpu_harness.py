@@ -24,12 +24,18 @@ SCRIPT = GPU / "prebuilt_gsplat.py"
 
 def _use_broken_so(tmp_path: Path, sources: bool) -> tuple[Path, subprocess.CompletedProcess]:
     site = tmp_path / "site"
-    shutil.copytree(Path(gsplat.__file__).parent, site / "gsplat",
-                    ignore=None if sources else shutil.ignore_patterns("*.cu"))  # fmt: skip
+    shutil.copytree(
+        Path(gsplat.__file__).parent, site / "gsplat", ignore=None if sources else shutil.ignore_patterns("*.cu")
+    )
     bad = tmp_path / "gsplat_cuda.so"
     bad.write_bytes(b"not an ELF file")
-    out = subprocess.run([sys.executable, str(SCRIPT), "use", str(site), str(bad)], check=False, capture_output=True,
-                         text=True, env={**os.environ, "PYTHONPATH": str(site)})  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, str(SCRIPT), "use", str(site), str(bad)],
+        check=False,
+        capture_output=True,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(site)},
+    )
     return site, out
 
 
@@ -66,8 +72,14 @@ def _wheelhouse(tmp_path: Path) -> Path:
 
 
 def _bash(script: str, **env: str) -> subprocess.CompletedProcess:
-    return subprocess.run(["bash", "-c", script], check=False, cwd=ROOT, capture_output=True, text=True,
-                          env={**os.environ, "PY": sys.executable, **env})  # fmt: skip
+    return subprocess.run(
+        ["bash", "-c", script],
+        check=False,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env={**os.environ, "PY": sys.executable, **env},
+    )
 
 
 def test_install_puts_the_wheelhouse_on_the_path_without_an_index(tmp_path):
@@ -90,8 +102,12 @@ def test_install_names_wheelhouse_sh_when_there_is_no_wheelhouse(tmp_path):
 
 
 def test_run_records_the_environment_and_refuses_an_unknown_step(tmp_path):
-    out = _bash("bash benchmarks/gpu/run.sh parity-typo", SKIP_INSTALL="1", OUT=str(tmp_path / "out"),
-                WORK=str(tmp_path / "work"))  # fmt: skip
+    out = _bash(
+        "bash benchmarks/gpu/run.sh parity-typo",
+        SKIP_INSTALL="1",
+        OUT=str(tmp_path / "out"),
+        WORK=str(tmp_path / "work"),
+    )
     assert out.returncode == 2
     assert "unknown step parity-typo" in out.stderr
     env = (tmp_path / "out" / "environment.txt").read_text()

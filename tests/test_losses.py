@@ -24,8 +24,9 @@ def test_depth_l1_over_valid_pixels_only():
 
 def _plane_depth(n_cam, offset, K, h, w):
     """z-depth of the plane n . p = offset (camera frame) through each pixel centre."""
-    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float64) + 0.5, torch.arange(w, dtype=torch.float64) + 0.5,
-                          indexing="ij")  # fmt: skip
+    v, u = torch.meshgrid(
+        torch.arange(h, dtype=torch.float64) + 0.5, torch.arange(w, dtype=torch.float64) + 0.5, indexing="ij"
+    )
     rays = torch.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], torch.ones_like(u)], -1)
     return (offset / (rays @ n_cam))[..., None]
 
@@ -138,7 +139,6 @@ def test_grid_nearest_agrees_with_kdtree():
         assert ((grid - exact) / exact).max() <= max_rel + 1e-6
 
 
-
 def _plane_view(width=48, height=36, factor=2, offset=0.0):
     """A fronto-parallel-tilted plane z = 4 / (1 - 0.3 x) seen from the origin (OpenCV camera = submap
     frame): rendered depth (plus `offset` metres), full-resolution priors of the truth, and a dense
@@ -169,8 +169,15 @@ def test_geometric_losses_of_a_plane():
     (up to the pooling of a curved depth map and finite differences) and lies on its LiDAR cloud;
     a 10 cm offset costs 0.05 x 0.1 in depth L1, leaves the normals alone and puts every rendered
     point 0.1 x |n_z| = 0.096 m off the plane (the accuracy term, completeness weighted 0 here)."""
-    terms = losses.GeometricTerms(depth_weight=0.05, normal_weight=0.1, chamfer=True, factor=2,
-                                  chamfer_samples=512, chamfer_reduction="mean", completeness_weight=0.0)  # fmt: skip
+    terms = losses.GeometricTerms(
+        depth_weight=0.05,
+        normal_weight=0.1,
+        chamfer=True,
+        factor=2,
+        chamfer_samples=512,
+        chamfer_reduction="mean",
+        completeness_weight=0.0,
+    )
     assert terms.names == ("mvs_depth", "mvs_normal", "lidar_chamfer")
     depth, covered, K, w2c, prior, normal, lidar = _plane_view()
     d, n, c = (float(v) for v in losses.geometric_losses(terms, lidar, depth.detach(), covered, K, w2c, prior, normal))

@@ -11,8 +11,8 @@ import sys
 import numpy as np
 import pytest
 
-from splatmap.submap import SubmapFormatError
 from splatmap.mapdata import load_map, load_queries
+from splatmap.submap import SubmapFormatError
 
 
 def test_load_map_and_queries(tiny_world):
@@ -39,7 +39,9 @@ def test_map_errors(world_copy):
     meta = json.loads((world_copy / "map.json").read_text())
     meta["submaps"][1]["T_world_submap"][0][1] += 0.2
     (world_copy / "map.json").write_text(json.dumps(meta))
-    with pytest.raises(SubmapFormatError, match=r"map.json submap 1 \(submap_001\) T_world_submap: the rotation is not orthonormal"):
+    with pytest.raises(
+        SubmapFormatError, match=r"map.json submap 1 \(submap_001\) T_world_submap: the rotation is not orthonormal"
+    ):
         load_map(world_copy)
     shutil.rmtree(world_copy / "submap_002")
     meta["submaps"][1]["T_world_submap"][0][1] -= 0.2
@@ -58,8 +60,12 @@ def test_query_errors(world_copy):
 
 def test_validate_command(tiny_world, world_copy):
     env = dict(os.environ, COLUMNS="1000")  # rich wraps to the terminal width; temporary paths are long
-    run = lambda root: subprocess.run([sys.executable, "-m", "reloc.cli.validate", str(root)],  # noqa: E731
-                                      capture_output=True, text=True, env=env)  # fmt: skip
+    run = lambda root: subprocess.run(
+        [sys.executable, "-m", "reloc.cli.validate", str(root)],
+        capture_output=True,
+        text=True,
+        env=env,
+    )
     ok = run(tiny_world)
     assert ok.returncode == 0, ok.stdout + ok.stderr
     assert "3 submaps" in ok.stdout and "hard negatives" in ok.stdout

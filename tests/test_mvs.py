@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 import torch
 
-from splatmap.camera import rigid
 from reloc.eval.depth import DepthErrors
 from reloc.mvs.backend import SceneBounds, View
 from reloc.mvs.bounds import bounds_from_lidar
@@ -21,6 +20,7 @@ from reloc.mvs.fill import FillConfig, fill_holes
 from reloc.mvs.planesweep import PlaneSweepBackend, PlaneSweepConfig, sgm_aggregate
 from reloc.mvs.priors import normals_of
 from reloc.mvs.views import NotEnoughSourceViews, ViewSelectionConfig, select_sources
+from splatmap.camera import rigid
 
 W, H = 96, 72
 K = np.array([[80.0, 0, W / 2], [0, 80.0, H / 2], [0, 0, 1]])
@@ -36,8 +36,12 @@ def _sample(tex: np.ndarray, s: np.ndarray, t: np.ndarray) -> np.ndarray:
     x, y = np.clip(s * (n - 1), 0, n - 1.001), np.clip(t * (n - 1), 0, n - 1.001)
     x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
     fx, fy = x - x0, y - y0
-    return ((1 - fx) * (1 - fy) * tex[y0, x0] + fx * (1 - fy) * tex[y0, x0 + 1]
-            + (1 - fx) * fy * tex[y0 + 1, x0] + fx * fy * tex[y0 + 1, x0 + 1])  # fmt: skip
+    return (
+        (1 - fx) * (1 - fy) * tex[y0, x0]
+        + fx * (1 - fy) * tex[y0, x0 + 1]
+        + (1 - fx) * fy * tex[y0 + 1, x0]
+        + fx * fy * tex[y0 + 1, x0 + 1]
+    )
 
 
 def render_plane(c2w_cv: np.ndarray, point: np.ndarray, normal: np.ndarray, tex: np.ndarray, size: float):
@@ -69,7 +73,7 @@ def _rig(n: int = 5, step: float = 0.3, pitch_deg: float = 0.0) -> list[np.ndarr
 def _views(c2ws, point, normal, seed=0, size=6.0):
     tex = _texture(seed)
     out = [render_plane(T, point, normal, tex, size) for T in c2ws]
-    views = [View(f"v{i}", img, K, T) for i, (T, (img, _)) in enumerate(zip(c2ws, out))]
+    views = [View(f"v{i}", img, K, T) for i, (T, (img, _)) in enumerate(zip(c2ws, out, strict=True))]
     return views, [d for _, d in out]
 
 
@@ -99,7 +103,8 @@ def test_plane_sweep_recovers_a_slanted_ground_plane_with_ground_planes():
     errs = {}
     for ground in (False, True):
         pred = PlaneSweepBackend(PlaneSweepConfig(num_planes=64, ground_planes=ground, device="cpu")).predict(
-            views[2], refs, bounds)
+            views[2], refs, bounds
+        )
         err, completeness = _relative_errors(pred, depths[2])
         errs[ground] = (np.median(err), np.mean(err < 0.03), completeness)
     median, within, completeness = errs[True]
@@ -191,7 +196,7 @@ def test_fill_keeps_off_depth_edges_and_bounds_its_reach():
     assert new[30:40, 40:].any()
     np.testing.assert_allclose(three[new], exact[new], rtol=1e-4)
     near = np.zeros_like(data)  # within the window's half-size of the data
-    for y, x in zip(*np.nonzero(data)):
+    for y, x in zip(*np.nonzero(data), strict=True):
         near[max(0, y - radius) : y + radius + 1, max(0, x - radius) : x + radius + 1] = True
     assert not (new & ~near).any()
     assert (fill_holes(np.where(data, exact, 0.0), FillConfig(passes=1, min_quadrants=4))[~data] == 0).all()

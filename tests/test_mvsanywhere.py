@@ -61,7 +61,8 @@ def make_view(name: str, w: int, h: int, K: np.ndarray, c2w: np.ndarray, value: 
 
 
 def test_scaled_K_sends_a_3d_point_to_the_same_image_location():
-    """Resizing w x h -> w' x h' (align_corners=False) moves the continuous coordinate x to x w'/w; the scaled K must agree."""
+    """Resizing w x h -> w' x h' (align_corners=False) moves the continuous coordinate x to x w'/w;
+    the scaled K must agree."""
     K = intrinsics(600.0, 610.0, 351.3, 247.9)  # a 688x512 camera, principal point off-centre
     rng = np.random.default_rng(1)
     X = np.c_[rng.uniform(-2, 2, 50), rng.uniform(-1.5, 1.5, 50), rng.uniform(1, 10, 50)]
@@ -115,7 +116,8 @@ def test_matching_intrinsics_are_4x4_at_a_quarter_of_the_model_size():
     # the far image corner (688, 512) of the original lands on the far corner (160, 120) of the matching grid
     ray = np.linalg.inv(K) @ [688.0, 512.0, 1.0]
     np.testing.assert_allclose((K44[:3, :3] @ ray)[:2], [160.0, 120.0], atol=1e-9)
-    # MVSA back-projects matching pixel centres (i + 0.5) with invK: pixel (0, 0) is the ray of original pixel (0.5*688/160 ...)
+    # MVSA back-projects matching pixel centres (i + 0.5) with invK: pixel (0, 0) is the ray of
+    # original pixel (0.5*688/160 ...)
     ray0 = invK44[:3, :3] @ [0.5, 0.5, 1.0]
     np.testing.assert_allclose((K @ ray0)[:2], [0.5 * 688 / 160, 0.5 * 512 / 120], atol=1e-9)
 
@@ -138,7 +140,8 @@ def test_extrinsics_are_inverse_rigid_motions_with_points_in_front_at_positive_z
 
 
 def test_relative_pose_of_a_sideways_step():
-    """Camera 2 is camera 1 moved 1 m along camera 1's x axis: a point 5 m ahead of camera 1 is 1 m to camera 2's left."""
+    """Camera 2 is camera 1 moved 1 m along camera 1's x axis: a point 5 m ahead of camera 1 is 1 m
+    to camera 2's left."""
     c2w_1 = pose(rotvec=(0.2, 0.7, -0.1), centre=(3.0, 1.0, -2.0))
     c2w_2 = c2w_1.copy()
     c2w_2[:3, 3] += c2w_1[:3, 0]
@@ -155,7 +158,7 @@ def test_imagenet_normalisation():
     mean, std = np.array(mvsa.IMAGENET_MEAN), np.array(mvsa.IMAGENET_STD)
     img = torch.from_numpy(np.stack([np.full((2, 3), m) for m in mean])).float()
     np.testing.assert_allclose(mvsa.imagenet_normalize(img).numpy(), 0.0, atol=1e-6)
-    img = torch.from_numpy(np.stack([np.full((2, 3), m + s) for m, s in zip(mean, std)])).float()
+    img = torch.from_numpy(np.stack([np.full((2, 3), m + s) for m, s in zip(mean, std, strict=True)])).float()
     np.testing.assert_allclose(mvsa.imagenet_normalize(img).numpy(), 1.0, atol=1e-6)
 
 
@@ -365,8 +368,13 @@ def test_missing_package_says_how_to_install(no_mvsa_env, tmp_path):
     with pytest.raises(mvsa.MVSAnywhereUnavailable) as e:
         mvsa.MVSAnywhereBackend(checkpoint=ckpt, device="cpu")
     msg = str(e.value)
-    for needle in ("`mvsanywhere` package is not importable", "non-commercial", "pip install -e", "kornia 0.6",
-                   mvsa.DINOV2_LAST_GOOD_COMMIT):  # fmt: skip
+    for needle in (
+        "`mvsanywhere` package is not importable",
+        "non-commercial",
+        "pip install -e",
+        "kornia 0.6",
+        mvsa.DINOV2_LAST_GOOD_COMMIT,
+    ):
         assert needle in msg, needle
 
 
@@ -415,8 +423,13 @@ def test_construction_guard_builds_locally_and_refuses_downloads(monkeypatch):
     fake_aa = types.ModuleType("antialiased_cnns")
     fake_aa.resnet18 = lambda pretrained=False, **kw: ("resnet18", pretrained)
     monkeypatch.setitem(sys.modules, "antialiased_cnns", fake_aa)
-    originals = (torch.hub.load, torch.hub.load_state_dict_from_url, torch.hub.download_url_to_file,
-                 torch.utils.model_zoo.load_url, fake_aa.resnet18)  # fmt: skip
+    originals = (
+        torch.hub.load,
+        torch.hub.load_state_dict_from_url,
+        torch.hub.download_url_to_file,
+        torch.utils.model_zoo.load_url,
+        fake_aa.resnet18,
+    )
 
     with mvsa.offline_model_construction(lambda name: built.append(name) or "local dinov2"):
         assert torch.hub.load("facebookresearch/dinov2", "dinov2_vitb14") == "local dinov2"
@@ -431,8 +444,13 @@ def test_construction_guard_builds_locally_and_refuses_downloads(monkeypatch):
         with pytest.raises(mvsa.DownloadRefused):
             torch.hub.download_url_to_file("https://example.com/x", "/tmp/x")
 
-    assert (torch.hub.load, torch.hub.load_state_dict_from_url, torch.hub.download_url_to_file,
-            torch.utils.model_zoo.load_url, fake_aa.resnet18) == originals  # fmt: skip
+    assert (
+        torch.hub.load,
+        torch.hub.load_state_dict_from_url,
+        torch.hub.download_url_to_file,
+        torch.utils.model_zoo.load_url,
+        fake_aa.resnet18,
+    ) == originals
 
 
 def test_load_weights_tolerates_only_geometry_buffers():

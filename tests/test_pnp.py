@@ -1,16 +1,22 @@
 """PnP baseline (issue #7): pixel-centre convention of the features, depth lifting, the RANSAC PnP
 core on exact correspondences with outliers, and pose recovery of a keyframe from its neighbours."""
 
-
 import numpy as np
 import pytest
 from PIL import Image
 
-from splatmap.submap import load_submap
-from splatmap.camera import c2w_cv_from_gl, project_points, rigid, rotation_angle_deg, yaw_pitch_roll_matrix
 from reloc.pose.features import CachingMatcher, SiftMatcher, make_matcher
-from reloc.pose.pnp import (PnPConfig, Reference, estimate_pose_pnp, lift_keypoints, refine_pnp, reprojection_errors,
-                            solve_pnp)  # fmt: skip
+from reloc.pose.pnp import (
+    PnPConfig,
+    Reference,
+    estimate_pose_pnp,
+    lift_keypoints,
+    refine_pnp,
+    reprojection_errors,
+    solve_pnp,
+)
+from splatmap.camera import c2w_cv_from_gl, project_points, rigid, rotation_angle_deg, yaw_pitch_roll_matrix
+from splatmap.submap import load_submap
 
 W, H = 160, 120
 K = np.array([[150.0, 0.0, W / 2], [0.0, 150.0, H / 2], [0.0, 0.0, 1.0]])  # pixel centres at +0.5
@@ -90,8 +96,10 @@ def test_refine_pnp_from_a_perturbed_start():
     n_out = int(0.3 * len(pix))
     pix[:n_out] = rng.uniform([0, 0], [W, H], (n_out, 2))
     np.testing.assert_array_less(reprojection_errors(pts[n_out:], pix[n_out:], K, c2w), 2.0)
-    start = rigid(yaw_pitch_roll_matrix(np.radians(2.0), np.radians(-1.0), 0.0) @ c2w[:3, :3],
-                  c2w[:3, 3] + np.array([0.2, -0.2, 0.1]))  # fmt: skip
+    start = rigid(
+        yaw_pitch_roll_matrix(np.radians(2.0), np.radians(-1.0), 0.0) @ c2w[:3, :3],
+        c2w[:3, 3] + np.array([0.2, -0.2, 0.1]),
+    )
     res = refine_pnp(pts, pix, K, start, reprojection_px=1.5)
     assert res.ok, res.failure
     assert np.linalg.norm(res.c2w_cv[:3, 3] - c2w[:3, 3]) < 0.02
@@ -140,7 +148,9 @@ def test_too_few_matches_is_a_failure_result_not_an_error():
 
 
 def test_unknown_matcher_name_is_a_clear_error():
-    with pytest.raises(ValueError, match="unknown matcher 'superglue'.*available: \\['aliked-lightglue', 'disk-lightglue', 'sift'\\]"):
+    with pytest.raises(
+        ValueError, match="unknown matcher 'superglue'.*available: \\['aliked-lightglue', 'disk-lightglue', 'sift'\\]"
+    ):
         make_matcher("superglue")
 
 

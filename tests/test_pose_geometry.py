@@ -152,8 +152,9 @@ def test_select_casting_gaussians_and_view_counts():
     scales = torch.tensor([[0.1, 0.1, 0.01]] * N)
     scales[2] = torch.tensor([1.0, 0.02, 0.02])  # needle
     scales[3, 0] = float("nan")
-    means = torch.tensor([[0.0, 0, 5], [0, 0, 5], [0, 0, 5], [0, 0, 5], [0.0, 0, -5], [0.01, 0, 5],
-                          [0.5, 0.5, 5], [1.0, 0, 5]])  # fmt: skip
+    means = torch.tensor(
+        [[0.0, 0, 5], [0, 0, 5], [0, 0, 5], [0, 0, 5], [0.0, 0, -5], [0.01, 0, 5], [0.5, 0.5, 5], [1.0, 0, 5]]
+    )
     # one camera at the origin looking down +z, 100x100, f=100: only means with z>0 in view
     c2w = torch.eye(4)[None]
     K = torch.tensor([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]])

@@ -4,9 +4,9 @@ errors exactly at the thresholds, candidate selection, and the summary layout.""
 import numpy as np
 import pytest
 
-from splatmap.camera import invert_rigid, rigid, yaw_pitch_roll_matrix
 from reloc.eval.pose_recall import pose_errors, recall, recall_best_of, select
 from reloc.eval.report import summarise
+from splatmap.camera import invert_rigid, rigid, yaw_pitch_roll_matrix
 
 
 def test_pose_errors_undo_the_submap_frame():
@@ -49,13 +49,20 @@ def test_selection_by_rank_confidence_and_best_of_k():
 
 def test_summary_layout_and_values():
     def rec(query, cands, relevant=("s1",)):
-        return {"variant": "regsplatfacto", "method": "pnp", "query": query, "relevant_submaps": list(relevant),
-                "candidates": [{**c, "ms": 3.0} for c in cands]}
+        return {
+            "variant": "regsplatfacto",
+            "method": "pnp",
+            "query": query,
+            "relevant_submaps": list(relevant),
+            "candidates": [{**c, "ms": 3.0} for c in cands],
+        }
 
-    records = [rec("a", [_cand(1, True, 1.0, 1.0, 0.9), _cand(2, True, 50.0, 90.0, 0.1)]),
-               rec("b", [_cand(1, True, 50.0, 90.0, 0.1), _cand(2, True, 5.0, 12.0, 0.8)]),
-               rec("c", [_cand(1, False), _cand(2, False)]),
-               rec("neg", [_cand(1, True, 1.0, 1.0, 0.9)], relevant=())]  # fmt: skip
+    records = [
+        rec("a", [_cand(1, True, 1.0, 1.0, 0.9), _cand(2, True, 50.0, 90.0, 0.1)]),
+        rec("b", [_cand(1, True, 50.0, 90.0, 0.1), _cand(2, True, 5.0, 12.0, 0.8)]),
+        rec("c", [_cand(1, False), _cand(2, False)]),
+        rec("neg", [_cand(1, True, 1.0, 1.0, 0.9)], relevant=()),
+    ]
     s = summarise(records, top_k=2)
     assert s["queries"] == 3 and s["hard_negatives"] == 1
     assert s["recall"]["regsplatfacto"]["pnp"] == pytest.approx({"10m_15deg": 2 / 3, "2m_10deg": 1 / 3})

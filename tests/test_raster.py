@@ -45,9 +45,17 @@ def test_single_isotropic_gaussian_matches_closed_form():
     viewmats, Ks = _camera(f, width, height)
     means = torch.tensor([[0.0, 0.0, z]])
     out, alpha, meta = rasterization_torch(
-        means, torch.tensor([[1.0, 0.0, 0.0, 0.0]]), torch.full((1, 3), s), torch.tensor([o]),
-        torch.ones(1, 3), viewmats, Ks, width, height, packed=False,
-    )  # fmt: skip
+        means,
+        torch.tensor([[1.0, 0.0, 0.0, 0.0]]),
+        torch.full((1, 3), s),
+        torch.tensor([o]),
+        torch.ones(1, 3),
+        viewmats,
+        Ks,
+        width,
+        height,
+        packed=False,
+    )
     var = (f * s / z) ** 2 + 0.3
     jj, ii = torch.meshgrid(torch.arange(width) + 0.5, torch.arange(height) + 0.5, indexing="xy")
     r2 = (jj - width / 2) ** 2 + (ii - height / 2) ** 2
@@ -76,9 +84,19 @@ def test_two_overlapping_gaussians_composite_front_to_back(swap):
     quats = torch.tensor([[1.0, 0, 0, 0]] * 2)
     bg = torch.tensor([[0.2, 0.3, 0.4]])
     out, alpha, _ = rasterization_torch(
-        means, quats, torch.full((2, 3), 1.0), opac, colors, viewmats, Ks, width, height,
-        render_mode="RGB+ED", backgrounds=bg, packed=False,
-    )  # fmt: skip
+        means,
+        quats,
+        torch.full((2, 3), 1.0),
+        opac,
+        colors,
+        viewmats,
+        Ks,
+        width,
+        height,
+        render_mode="RGB+ED",
+        backgrounds=bg,
+        packed=False,
+    )
     centre = out[0, height // 2, width // 2]
     a = 1 - (1 - o1) * (1 - o2)
     torch.testing.assert_close(centre[:3], o1 * c1 + (1 - o1) * o2 * c2 + (1 - a) * bg[0])
@@ -121,9 +139,20 @@ def test_render_matches_naive_kernel_transcription(sh_degree):
     viewmats, Ks = _camera(30.0, 37, 29)  # not a multiple of the 16-px tile
     bg = torch.tensor([[0.1, 0.5, 0.9]])
     out, alpha, _ = rasterization_torch(
-        means, quats, scales, opac, colors, viewmats, Ks, 37, 29, sh_degree=sh_degree,
-        render_mode="RGB+ED", backgrounds=bg, packed=False,
-    )  # fmt: skip
+        means,
+        quats,
+        scales,
+        opac,
+        colors,
+        viewmats,
+        Ks,
+        37,
+        29,
+        sh_degree=sh_degree,
+        render_mode="RGB+ED",
+        backgrounds=bg,
+        packed=False,
+    )
     ref, ref_alpha = naive_render(means, quats, scales, opac, colors, viewmats[0], Ks[0], 37, 29, sh_degree, bg[0])
     assert float((ref_alpha > 0.9).float().mean()) > 0.2, "the scene should saturate pixels"
     assert float((ref_alpha > 0.9998).float().mean()) > 0.01, "the scene should hit the 1e-4 early stop"
@@ -186,13 +215,25 @@ def test_absgrad_is_sum_of_per_pixel_gradient_magnitudes():
 def test_default_strategy_refines_with_our_meta():
     """gsplat's DefaultStrategy reads means2d.absgrad, radii, width/height/n_cameras from our meta."""
     means, quats, scales, opac, colors = _random_scene(200)
-    params = torch.nn.ParameterDict({
-        "means": means, "quats": quats, "scales": torch.log(scales), "opacities": torch.logit(opac.clamp(0.02, 0.98)),
-        "colors": colors,
-    })  # fmt: skip
+    params = torch.nn.ParameterDict(
+        {
+            "means": means,
+            "quats": quats,
+            "scales": torch.log(scales),
+            "opacities": torch.logit(opac.clamp(0.02, 0.98)),
+            "colors": colors,
+        }
+    )
     optimizers = {k: torch.optim.Adam([p], lr=1e-3) for k, p in params.items()}
-    strategy = DefaultStrategy(refine_start_iter=2, refine_every=2, reset_every=6, grow_grad2d=1e-6,
-                               pause_refine_after_reset=0, absgrad=True, verbose=False)  # fmt: skip
+    strategy = DefaultStrategy(
+        refine_start_iter=2,
+        refine_every=2,
+        reset_every=6,
+        grow_grad2d=1e-6,
+        pause_refine_after_reset=0,
+        absgrad=True,
+        verbose=False,
+    )
     strategy.check_sanity(params, optimizers)
     state = strategy.initialize_state(scene_scale=1.0)
     viewmats, Ks = _camera()
@@ -200,9 +241,18 @@ def test_default_strategy_refines_with_our_meta():
     counts = []
     for step in range(8):
         out, _, info = rasterization_torch(
-            params["means"], params["quats"], torch.exp(params["scales"]), torch.sigmoid(params["opacities"]),
-            params["colors"], viewmats, Ks, 33, 25, packed=False, absgrad=True,
-        )  # fmt: skip
+            params["means"],
+            params["quats"],
+            torch.exp(params["scales"]),
+            torch.sigmoid(params["opacities"]),
+            params["colors"],
+            viewmats,
+            Ks,
+            33,
+            25,
+            packed=False,
+            absgrad=True,
+        )
         strategy.step_pre_backward(params, optimizers, state, step, info)
         (out - target).abs().mean().backward()
         strategy.step_post_backward(params, optimizers, state, step, info, packed=False)
@@ -229,8 +279,9 @@ def test_separate_depth_pass_renders_expected_depth(packed):
     """`render_expected_depth` on an RGB call's meta gives render mode "ED"'s depth and alpha."""
     means, quats, scales, opac, colors = _random_scene(80)
     viewmats, Ks = _camera()
-    ed, ed_alpha, _ = rasterization_torch(means, quats, scales, opac, colors, viewmats, Ks, 33, 25, packed=packed,
-                                          render_mode="ED")  # fmt: skip
+    ed, ed_alpha, _ = rasterization_torch(
+        means, quats, scales, opac, colors, viewmats, Ks, 33, 25, packed=packed, render_mode="ED"
+    )
     _, alpha, meta = rasterization_torch(means, quats, scales, opac, colors, viewmats, Ks, 33, 25, packed=packed)
     depth, depth_alpha, _ = render_expected_depth(meta)
     torch.testing.assert_close(depth, ed)
@@ -274,7 +325,7 @@ def test_depth_pass_keeps_gradients_and_leaves_densification_to_colour():
             loss = loss + geometric(depth, depth_alpha)
         loss.backward()
         runs[name] = ([p.grad for p in params], statistic(info))
-    for one, two in zip(runs["one pass"][0], runs["two passes"][0]):
+    for one, two in zip(runs["one pass"][0], runs["two passes"][0], strict=True):
         torch.testing.assert_close(one, two, atol=1e-6, rtol=1e-4)
     torch.testing.assert_close(runs["two passes"][1], runs["colour only"][1], atol=1e-7, rtol=1e-4)
     # The geometric loss does move the statistic when it shares the pass.

@@ -5,11 +5,11 @@ start that sees none of what the query sees it keeps the start and says so."""
 import numpy as np
 import pytest
 
-from splatmap.camera import rigid, rotation_angle_deg, yaw_pitch_roll_matrix
 from reloc.pose.features import SiftMatcher
 from reloc.pose.refine import RefineConfig, refine_pose
 from reloc.world.config import PRESETS
 from reloc.world.terrain_view import keyframe_in_world, terrain_renderer
+from splatmap.camera import rigid, rotation_angle_deg, yaw_pitch_roll_matrix
 
 
 @pytest.fixture(scope="module")

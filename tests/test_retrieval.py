@@ -64,31 +64,57 @@ def test_salad_head_shapes_and_normalisation():
     # final L2 norm (each was unit), and the token block is the normalised token MLP output.
     scale = 1 / np.sqrt(8 + 1)
     g, v = out[:, :12], out[:, 12:].reshape(3, 16, 8)
-    np.testing.assert_allclose(g.detach().numpy(), scale * F.normalize(head.token_features(token)).detach().numpy(),
-                               rtol=1e-5, atol=1e-7)  # fmt: skip
+    np.testing.assert_allclose(
+        g.detach().numpy(), scale * F.normalize(head.token_features(token)).detach().numpy(), rtol=1e-5, atol=1e-7
+    )
     np.testing.assert_allclose(v.norm(dim=1).detach().numpy(), scale, rtol=1e-5)
 
 
 def public_salad_state_dict() -> dict[str, torch.Tensor]:
     """Random tensors under the key names and shapes of the public dino_salad.ckpt (research notes
     §1.5), written out from the spec rather than from our model."""
-    sd = {"cls_token": (1, 1, 768), "pos_embed": (1, 1370, 768), "mask_token": (1, 768),
-          "patch_embed.proj.weight": (768, 3, 14, 14), "patch_embed.proj.bias": (768,)}  # fmt: skip
+    sd = {
+        "cls_token": (1, 1, 768),
+        "pos_embed": (1, 1370, 768),
+        "mask_token": (1, 768),
+        "patch_embed.proj.weight": (768, 3, 14, 14),
+        "patch_embed.proj.bias": (768,),
+    }
     for i in range(12):
-        for name, shape in [("norm1.weight", (768,)), ("norm1.bias", (768,)), ("attn.qkv.weight", (2304, 768)),
-                            ("attn.qkv.bias", (2304,)), ("attn.proj.weight", (768, 768)), ("attn.proj.bias", (768,)),
-                            ("ls1.gamma", (768,)), ("norm2.weight", (768,)), ("norm2.bias", (768,)),
-                            ("mlp.fc1.weight", (3072, 768)), ("mlp.fc1.bias", (3072,)), ("mlp.fc2.weight", (768, 3072)),
-                            ("mlp.fc2.bias", (768,)), ("ls2.gamma", (768,))]:  # fmt: skip
+        for name, shape in [
+            ("norm1.weight", (768,)),
+            ("norm1.bias", (768,)),
+            ("attn.qkv.weight", (2304, 768)),
+            ("attn.qkv.bias", (2304,)),
+            ("attn.proj.weight", (768, 768)),
+            ("attn.proj.bias", (768,)),
+            ("ls1.gamma", (768,)),
+            ("norm2.weight", (768,)),
+            ("norm2.bias", (768,)),
+            ("mlp.fc1.weight", (3072, 768)),
+            ("mlp.fc1.bias", (3072,)),
+            ("mlp.fc2.weight", (768, 3072)),
+            ("mlp.fc2.bias", (768,)),
+            ("ls2.gamma", (768,)),
+        ]:
             sd[f"blocks.{i}.{name}"] = shape
     sd.update({"norm.weight": (768,), "norm.bias": (768,)})
     state = {f"backbone.model.{k}": torch.randn(s) * 0.02 for k, s in sd.items()}
-    for k, s in {"token_features.0.weight": (512, 768), "token_features.0.bias": (512,),
-                 "token_features.2.weight": (256, 512), "token_features.2.bias": (256,),
-                 "cluster_features.0.weight": (512, 768, 1, 1), "cluster_features.0.bias": (512,),
-                 "cluster_features.3.weight": (128, 512, 1, 1), "cluster_features.3.bias": (128,),
-                 "score.0.weight": (512, 768, 1, 1), "score.0.bias": (512,),
-                 "score.3.weight": (64, 512, 1, 1), "score.3.bias": (64,), "dust_bin": ()}.items():  # fmt: skip
+    for k, s in {
+        "token_features.0.weight": (512, 768),
+        "token_features.0.bias": (512,),
+        "token_features.2.weight": (256, 512),
+        "token_features.2.bias": (256,),
+        "cluster_features.0.weight": (512, 768, 1, 1),
+        "cluster_features.0.bias": (512,),
+        "cluster_features.3.weight": (128, 512, 1, 1),
+        "cluster_features.3.bias": (128,),
+        "score.0.weight": (512, 768, 1, 1),
+        "score.0.bias": (512,),
+        "score.3.weight": (64, 512, 1, 1),
+        "score.3.bias": (64,),
+        "dust_bin": (),
+    }.items():
         state[f"aggregator.{k}"] = torch.randn(s) * 0.05
     return state
 
@@ -142,8 +168,14 @@ def test_missing_weights_message(tmp_path, monkeypatch):
     with pytest.raises(MissingWeightsError) as err:
         make_descriptor("salad")
     message = str(err.value)
-    for expected in ("dino_salad.ckpt", "never downloaded", "explicit path (--weights): not given", f"${SALAD_ENV}: not set",
-                     str(tmp_path / "torch" / "hub" / "checkpoints" / "dino_salad.ckpt"), "--descriptor effnet_gem"):  # fmt: skip
+    for expected in (
+        "dino_salad.ckpt",
+        "never downloaded",
+        "explicit path (--weights): not given",
+        f"${SALAD_ENV}: not set",
+        str(tmp_path / "torch" / "hub" / "checkpoints" / "dino_salad.ckpt"),
+        "--descriptor effnet_gem",
+    ):
         assert expected in message
     monkeypatch.setenv(SALAD_ENV, str(tmp_path / "nowhere.ckpt"))
     with pytest.raises(MissingWeightsError, match="nowhere.ckpt \\(missing\\)"):
@@ -183,12 +215,13 @@ def test_faiss_round_trip(tmp_path):
         index.save(tmp_path / config.kind)
         loaded = FrameIndex.load(tmp_path / config.kind)
         assert loaded.ids == ids and loaded.meta == json.loads(json.dumps(index.meta))
-        for a, b in zip(index.search(q, 5), loaded.search(q, 5)):
+        for a, b in zip(index.search(q, 5), loaded.search(q, 5), strict=True):
             np.testing.assert_array_equal(a, b)
         hits = (loaded.search(q, 1)[1][:, 0] == np.arange(10)).mean()
         assert hits >= (0.8 if config.kind == "ivfpq" else 1.0)  # PQ codes are lossy
-    np.testing.assert_allclose(FrameIndex.load(tmp_path / "flat").search(q, 3)[0], np.sort(q @ x.T, axis=1)[:, ::-1][:, :3],
-                               rtol=1e-5)  # fmt: skip
+    np.testing.assert_allclose(
+        FrameIndex.load(tmp_path / "flat").search(q, 3)[0], np.sort(q @ x.T, axis=1)[:, ::-1][:, :3], rtol=1e-5
+    )
     with pytest.raises(IndexFormatError, match="missing index.faiss, ids.json, meta.json.*reloc-index"):
         FrameIndex.load(tmp_path / "none")
 
@@ -197,7 +230,9 @@ def test_collapse_to_submaps_and_widening():
     ids = [FrameId(s, f"kf_{i}", "") for i, s in enumerate(["a", "a", "b", "a", "c", "b"])]
     found = collapse_to_submaps(np.array([0.9, 0.8, 0.7, 0.6, 0.5, 0.4]), np.array([1, 0, 2, 3, 4, 5]), ids, 2)
     assert [(c.rank, c.submap, c.score, c.best_frame, c.frame_rank) for c in found] == [
-        (1, "a", 0.9, "kf_1", 1), (2, "b", 0.7, "kf_2", 3)]  # fmt: skip
+        (1, "a", 0.9, "kf_1", 1),
+        (2, "b", 0.7, "kf_2", 3),
+    ]
     # Ten near-duplicate frames of one submap fill the top frames; candidates still rank all three
     # submaps by their best frame, as a brute-force max over each submap's frames does.
     rng = np.random.default_rng(1)
@@ -238,8 +273,17 @@ def test_index_and_retrieve_commands(tiny_world, tmp_path):
     meta = json.loads((folder / "meta.json").read_text())
     assert meta["frames"] == 24 and meta["submaps"] == 3 and meta["dim"] == 512
     out = tmp_path / "retrieval.json"
-    done = run("reloc.cli.retrieve", "--map", str(world), "--queries", str(world / "queries.json"), "--out", str(out),
-               "--descriptor", "gist")  # fmt: skip
+    done = run(
+        "reloc.cli.retrieve",
+        "--map",
+        str(world),
+        "--queries",
+        str(world / "queries.json"),
+        "--out",
+        str(out),
+        "--descriptor",
+        "gist",
+    )
     assert done.returncode == 0, done.stderr
     result = json.loads(out.read_text())
     queries = json.loads((world / "queries.json").read_text())["queries"]
@@ -253,8 +297,17 @@ def test_index_and_retrieve_commands(tiny_world, tmp_path):
         "reloc.cli.retrieve", "--map", str(world), "--queries", str(world / "queries.json"), "--out", str(out)
     )
     assert missing.returncode == 1 and "retrieval/effnet_gem: not a retrieval index" in missing.stdout.replace("\n", "")
-    missing = run("reloc.cli.retrieve", "--map", str(world), "--queries", str(world / "nope.json"), "--out", str(out),
-                  "--descriptor", "gist")  # fmt: skip
+    missing = run(
+        "reloc.cli.retrieve",
+        "--map",
+        str(world),
+        "--queries",
+        str(world / "nope.json"),
+        "--out",
+        str(out),
+        "--descriptor",
+        "gist",
+    )
     assert missing.returncode == 1 and "nope.json does not exist" in missing.stdout.replace("\n", "")
 
 

@@ -7,14 +7,21 @@ import torch
 
 from benchmarks.gpu.bundle import strip_module
 from regsplatfacto.data.lidar_colours import colour_points
-from splatmap.submap import load_submap, read_lidar
-from splatmap.camera import rotation_angle_deg
-from splatmap.mapdata import load_map
 from reloc.pose.backbone import PatchFeatures, make_backbone
 from reloc.pose.rays import RayConfig, RaySet
 from reloc.pose.scene import GaussianScene
 from reloc.pose.sixdgs import SixDGSConfig, estimate_pose, soft_argmax_pixels, top_rays_one_per_gaussian
-from reloc.pose.sixdgs_train import TrainConfig, TrainingViews, load_sixdgs, ray_targets, train_sixdgs, views_from_submap
+from reloc.pose.sixdgs_train import (
+    TrainConfig,
+    TrainingViews,
+    load_sixdgs,
+    ray_targets,
+    train_sixdgs,
+    views_from_submap,
+)
+from splatmap.camera import rotation_angle_deg
+from splatmap.mapdata import load_map
+from splatmap.submap import load_submap, read_lidar
 
 SMALL = SixDGSConfig(short_side=128, width=128, rays=RayConfig(cells=20, max_gaussians=600))
 
@@ -57,8 +64,9 @@ def test_top_rays_keep_each_gaussians_best_ray():
 
 def test_soft_argmax_returns_patch_centre_of_a_peak():
     h, w = 3, 4
-    pixels = torch.stack(torch.meshgrid(torch.arange(h) * 10.0 + 5, torch.arange(w) * 10.0 + 5, indexing="ij")[::-1],
-                         -1).reshape(-1, 2)  # fmt: skip
+    pixels = torch.stack(
+        torch.meshgrid(torch.arange(h) * 10.0 + 5, torch.arange(w) * 10.0 + 5, indexing="ij")[::-1], -1
+    ).reshape(-1, 2)
     patches = PatchFeatures(torch.zeros(1, h * w, 1), pixels, (h, w))
     logits = torch.full((h * w, 2), -30.0)
     logits[1 * w + 2, 0] = 0.0  # ray 0 peaks at row 1, col 2
@@ -81,7 +89,7 @@ def tiny_submap(tiny_world):
 
 def _split(views: TrainingViews, held_out: list[int]) -> tuple[TrainingViews, TrainingViews]:
     keep = [i for i in range(len(views.names)) if i not in held_out]
-    pick = lambda idx: TrainingViews(views.images[idx], views.K, views.c2w_cv[idx], [views.names[i] for i in idx])  # noqa: E731
+    pick = lambda idx: TrainingViews(views.images[idx], views.K, views.c2w_cv[idx], [views.names[i] for i in idx])
     return pick(keep), pick(held_out)
 
 
@@ -106,7 +114,7 @@ def test_training_resumes_exactly(tiny_submap, tmp_path, monkeypatch):
     monkeypatch.setattr(torch.optim.AdamW, "step", step)
     assert torch.load(tmp_path / "cut.pt", weights_only=False)["step"] == 2
     resumed = train_sixdgs(scene, views, backbone, tmp_path / "cut.pt", SMALL, tcfg, progress=False)
-    for (name, a), b in zip(full.state_dict().items(), resumed.state_dict().values()):
+    for (name, a), b in zip(full.state_dict().items(), resumed.state_dict().values(), strict=True):
         torch.testing.assert_close(a, b, msg=name)
     loaded = load_sixdgs(tmp_path / "cut.pt")
     torch.testing.assert_close(loaded.state_dict()["key.weight"], full.state_dict()["key.weight"])
@@ -127,13 +135,14 @@ def test_improved_mode_beats_random_poses_on_held_out_keyframes(tiny_submap, tmp
     scene, views = tiny_submap
     train, held = _split(views, [2, 6])
     backbone = make_backbone("effnet_lite0", SMALL.short_side)
-    model = train_sixdgs(scene, train, backbone, tmp_path / "m.pt", SMALL, TrainConfig(steps=200, batch=4),
-                         progress=False)  # fmt: skip
+    model = train_sixdgs(
+        scene, train, backbone, tmp_path / "m.pt", SMALL, TrainConfig(steps=200, batch=4), progress=False
+    )
     K = views.K.double()
 
     def errors(v: TrainingViews, mode: str):
         t, r = [], []
-        for img, gt in zip(v.images, v.c2w_cv.double().numpy()):
+        for img, gt in zip(v.images, v.c2w_cv.double().numpy(), strict=True):
             est = estimate_pose(model, backbone(img[None]), K, mode)
             assert est.ok, est.failure
             assert 0.0 <= est.confidence <= 1.0
@@ -143,8 +152,11 @@ def test_improved_mode_beats_random_poses_on_held_out_keyframes(tiny_submap, tmp
 
     centres = views.c2w_cv[:, :3, 3].numpy()
     rng = np.random.default_rng(0)
-    random_err = [np.linalg.norm(rng.uniform(centres.min(0) - 5, centres.max(0) + 5) - c)
-                  for c in held.c2w_cv[:, :3, 3].numpy() for _ in range(200)]  # fmt: skip
+    random_err = [
+        np.linalg.norm(rng.uniform(centres.min(0) - 5, centres.max(0) + 5) - c)
+        for c in held.c2w_cv[:, :3, 3].numpy()
+        for _ in range(200)
+    ]
     t_held, _ = errors(held, "improved")
     assert np.median(t_held) < 0.4 * np.median(random_err), (t_held, np.median(random_err))
     t_train, r_train = errors(train, "improved")

@@ -24,11 +24,11 @@ import pytest
 import torch
 from plyfile import PlyData
 
-from splatmap.ply import read_points_ply
 from regsplatfacto.method_configs import VARIANTS
 from reloc.checkpoints import load_pipeline
 from reloc.eval.recon import reconstruction_metrics
 from reloc.mvs.priors import write_exact_priors
+from splatmap.ply import read_points_ply
 from tests.conftest import SHARED_METHODS, TRAIN_SCHEDULE, train_runs
 
 BIN = Path(sys.executable).parent
@@ -153,8 +153,19 @@ def test_metric_frame_scale_and_backend(runs):
 
 
 def test_export_is_in_the_metric_frame(runs, tmp_path, world):
-    proc = subprocess.run([str(BIN / "ns-export"), "gaussian-splat", "--load-config", str(runs["regsplatfacto"]),
-                           "--output-dir", str(tmp_path)], capture_output=True, text=True, env=ENV)  # fmt: skip
+    proc = subprocess.run(
+        [
+            str(BIN / "ns-export"),
+            "gaussian-splat",
+            "--load-config",
+            str(runs["regsplatfacto"]),
+            "--output-dir",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        env=ENV,
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     vertex = PlyData.read(str(tmp_path / "splat.ply"))["vertex"]
     xyz = np.stack([vertex["x"], vertex["y"], vertex["z"]], -1)
@@ -169,9 +180,20 @@ def test_viewer_answers_http(runs):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    proc = subprocess.Popen([str(BIN / "ns-viewer"), "--load-config", str(runs["regsplatfacto"]),
-                             "--viewer.websocket-host", "127.0.0.1", "--viewer.websocket-port", str(port)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=ENV)  # fmt: skip
+    proc = subprocess.Popen(
+        [
+            str(BIN / "ns-viewer"),
+            "--load-config",
+            str(runs["regsplatfacto"]),
+            "--viewer.websocket-host",
+            "127.0.0.1",
+            "--viewer.websocket-port",
+            str(port),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        env=ENV,
+    )
     try:
         deadline, status = time.time() + 120, None
         while time.time() < deadline and proc.poll() is None:
@@ -189,8 +211,13 @@ def test_viewer_answers_http(runs):
 def test_recon_command(runs, tmp_path):
     out = tmp_path / "recon.json"
     configs = [str(runs["regsplatfacto"]), str(runs["regsplatfacto-photo"])]
-    proc = subprocess.run([str(BIN / "reloc-recon"), "--checkpoints", *configs, "--out", str(out)],
-                          capture_output=True, text=True, env=ENV, cwd=tmp_path)  # fmt: skip
+    proc = subprocess.run(
+        [str(BIN / "reloc-recon"), "--checkpoints", *configs, "--out", str(out)],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        cwd=tmp_path,
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     results = json.loads(out.read_text())
     assert set(results) == set(configs)
@@ -204,8 +231,8 @@ def test_recon_command(runs, tmp_path):
 def test_render_at_a_pose_is_the_keyframe_render(runs, world):
     """`TrainedSubmap.render` from a keyframe's OpenCV pose and intrinsics reproduces the
     model's own render of that keyframe camera (the GL/CV and intrinsics plumbing of the panels)."""
-    from splatmap.camera import c2w_cv_from_gl
     from reloc.eval.localize import EvalConfig, TrainedSubmap
+    from splatmap.camera import c2w_cv_from_gl
     from splatmap.mapdata import SubmapEntry
 
     sm = TrainedSubmap(runs["regsplatfacto"], SubmapEntry("submap_001", world / "submap_001", np.eye(4)), EvalConfig())

@@ -111,9 +111,16 @@ def test_sync_free_strategy_matches_gsplat():
             seen = torch.rand(shape, generator=g) > 0.4
             radii = torch.ceil(3.0 * torch.sqrt(lam + ours.eps2d)).int() * seen  # gsplat's, blur included
             conics = torch.where(seen[..., None], _blurred_conics(own, ours.eps2d), torch.nan).float()
-            info = {"width": 640, "height": 480, "n_cameras": cameras, "radii": radii, "gaussian_ids": None,
-                    "means2d": means2d, "conics": conics}  # fmt: skip
-            for strategy, state in zip((reference, ours), states):
+            info = {
+                "width": 640,
+                "height": 480,
+                "n_cameras": cameras,
+                "radii": radii,
+                "gaussian_ids": None,
+                "means2d": means2d,
+                "conics": conics,
+            }
+            for strategy, state in zip((reference, ours), states, strict=True):
                 strategy._update_state(params, state, info, packed=False)
             expected = torch.maximum(expected, (3.0 * lam.sqrt() * seen).amax(0).float() / 640)
         for key in ("grad2d", "count"):
@@ -133,30 +140,51 @@ def test_screen_size_split_ignores_the_rasterizer_blur():
     n = 40
     scales = torch.cat([torch.full((n, 3), 0.001), torch.full((n, 3), 0.1)])  # at 2 m, f = 20 px: 0.01 and 1 px sigma
     g = torch.Generator().manual_seed(3)
-    means = torch.cat([0.1 * torch.rand(2 * n, 2, generator=g) - 0.05, torch.full((2 * n, 1), 2.0)], dim=1)  # near the axis
+    means = torch.cat(
+        [0.1 * torch.rand(2 * n, 2, generator=g) - 0.05, torch.full((2 * n, 1), 2.0)], dim=1
+    )  # near the axis
     means.requires_grad_()  # as in training: the conics carry a graph
     quats = torch.tensor([[1.0, 0.0, 0.0, 0.0]]).expand(2 * n, 4)
     K = torch.tensor([[[20.0, 0.0, 12.0], [0.0, 20.0, 9.0], [0.0, 0.0, 1.0]]])
-    _, _, info = rasterization(means, quats, scales, torch.ones(2 * n), torch.rand(2 * n, 3, generator=g), torch.eye(4)[None], K,
-                               24, 18, packed=False, backend="torch")  # fmt: skip
+    _, _, info = rasterization(
+        means,
+        quats,
+        scales,
+        torch.ones(2 * n),
+        torch.rand(2 * n, 3, generator=g),
+        torch.eye(4)[None],
+        K,
+        24,
+        18,
+        packed=False,
+        backend="torch",
+    )
     info["means2d"].grad = torch.zeros_like(info["means2d"])
     assert (info["radii"] > 0).all()
-    for strategy, splits_sub_pixel in ((DefaultStrategy(refine_scale2d_stop_iter=4000), True),
-                                       (SyncFreeDefaultStrategy(refine_scale2d_stop_iter=4000), False)):  # fmt: skip
+    for strategy, splits_sub_pixel in (
+        (DefaultStrategy(refine_scale2d_stop_iter=4000), True),
+        (SyncFreeDefaultStrategy(refine_scale2d_stop_iter=4000), False),
+    ):
         state = strategy.initialize_state()
         strategy._update_state({"means": means.detach()}, state, info, packed=False)
         candidates = state["radii"] > strategy.grow_scale2d
         assert candidates[:n].all() if splits_sub_pixel else not candidates[:n].any()
         assert candidates[n:].all()
-    assert torch.allclose(state["radii"] * 24, torch.cat([torch.full((n,), 0.03), torch.full((n,), 3.0)]), rtol=0.01, atol=0.005)
+    assert torch.allclose(
+        state["radii"] * 24, torch.cat([torch.full((n,), 0.03), torch.full((n,), 3.0)]), rtol=0.01, atol=0.005
+    )
 
 
 def _gaussians(n: int, g: torch.Generator):
-    params = torch.nn.ParameterDict({
-        "means": torch.randn(n, 3, generator=g), "scales": torch.full((n, 3), -6.0),  # smaller than grow_scale3d: duplicated, not split
-        "quats": torch.nn.functional.normalize(torch.randn(n, 4, generator=g), dim=-1),
-        "opacities": torch.zeros(n, 1), "features_dc": torch.rand(n, 3, generator=g),
-    })  # fmt: skip
+    params = torch.nn.ParameterDict(
+        {
+            "means": torch.randn(n, 3, generator=g),
+            "scales": torch.full((n, 3), -6.0),  # smaller than grow_scale3d: duplicated, not split
+            "quats": torch.nn.functional.normalize(torch.randn(n, 4, generator=g), dim=-1),
+            "opacities": torch.zeros(n, 1),
+            "features_dc": torch.rand(n, 3, generator=g),
+        }
+    )
     optimizers = {k: torch.optim.Adam([v], lr=1e-3) for k, v in params.items()}
     return params, optimizers
 
@@ -246,8 +274,13 @@ def _camera() -> Cameras:
     a = math.radians(10.0)
     c2w = torch.tensor([[math.cos(a), 0, math.sin(a), 0.3], [0, 1, 0, -0.1], [-math.sin(a), 0, math.cos(a), 0.2]])
     return Cameras(
-        camera_to_worlds=c2w[None], fx=torch.tensor([[40.0]]), fy=torch.tensor([[42.0]]), cx=torch.tensor([[32.0]]),
-        cy=torch.tensor([[24.0]]), width=torch.tensor([[64]]), height=torch.tensor([[48]]),
+        camera_to_worlds=c2w[None],
+        fx=torch.tensor([[40.0]]),
+        fy=torch.tensor([[42.0]]),
+        cx=torch.tensor([[32.0]]),
+        cy=torch.tensor([[24.0]]),
+        width=torch.tensor([[64]]),
+        height=torch.tensor([[48]]),
         camera_type=CameraType.PERSPECTIVE,
     )
 
@@ -288,6 +321,7 @@ def test_downscale_factor_follows_splatfactos_resolution_schedule():
 def test_priors_are_cached_on_the_models_device(monkeypatch):
     """`FullImageDatamanager._load_images`'s data, with the priors moved where the images are cached
     ("gpu": the model's device, `meta` standing in for it here) and left alone otherwise."""
+
     def load_images(self, split, cache_images_device):
         priors = {"depth_prior": torch.ones(4, 5, 1), "normal_prior": torch.ones(4, 5, 3), "other": torch.ones(1)}
         return [{"image": torch.zeros(4, 5, 3), **priors}, {"image": torch.zeros(4, 5, 3)}]

@@ -11,7 +11,9 @@ import sys
 import numpy as np
 from scipy import ndimage
 
-from splatmap.submap import load_submap, read_lidar
+from reloc.world.config import PRESETS
+from reloc.world.generate import build_terrain, world_rngs
+from reloc.world.trajectory import Pass, RevisitConfig, mapping_path, revisit_passes
 from splatmap.camera import (
     c2w_cv_from_gl,
     c2w_gl_from_cv,
@@ -20,9 +22,7 @@ from splatmap.camera import (
     rotation_error,
     yaw_pitch_roll_matrix,
 )
-from reloc.world.config import PRESETS
-from reloc.world.generate import build_terrain, world_rngs
-from reloc.world.trajectory import Pass, RevisitConfig, mapping_path, revisit_passes
+from splatmap.submap import load_submap, read_lidar
 
 
 def _submaps(world):
@@ -63,7 +63,7 @@ def test_poses_and_depth_describe_the_terrain(tiny_world):
     terrain = build_terrain(cfg, world_rngs(cfg)["detail"])[0]
     world_map = json.loads((tiny_world / "map.json").read_text())
     gaps = []
-    for entry, submap in zip(world_map["submaps"], _submaps(tiny_world)):
+    for entry, submap in zip(world_map["submaps"], _submaps(tiny_world), strict=True):
         T_ws = np.asarray(entry["T_world_submap"])
         for kf in submap.keyframes:
             depth = np.load(kf.gt_depth_path)
@@ -83,7 +83,9 @@ def test_poses_and_depth_describe_the_terrain(tiny_world):
 def test_every_pose_is_a_rotation(tiny_world):
     mats = [kf.c2w_gl for s in _submaps(tiny_world) for kf in s.keyframes]
     mats += [np.asarray(s["T_world_submap"]) for s in json.loads((tiny_world / "map.json").read_text())["submaps"]]
-    mats += [np.asarray(q["transform_matrix"]) for q in json.loads((tiny_world / "queries.json").read_text())["queries"]]
+    mats += [
+        np.asarray(q["transform_matrix"]) for q in json.loads((tiny_world / "queries.json").read_text())["queries"]
+    ]
     assert len(mats) > 30
     for T in mats:
         assert rotation_error(T[:3, :3], tol=1e-9) is None
@@ -131,10 +133,12 @@ def test_repeat_pass_follows_the_mapping_pass_sideways():
     adding it leaves the other passes as they were."""
     cfg = PRESETS["small"][1]
     mapping = Pass("mapping", "mapping", mapping_path(cfg.path, cfg.crop[:2]), 0.0)
-    base = revisit_passes(mapping, RevisitConfig(**{**cfg.revisits.__dict__, "repeat_fraction": 0.0}), np.random.default_rng(3))
+    base = revisit_passes(
+        mapping, RevisitConfig(**{**cfg.revisits.__dict__, "repeat_fraction": 0.0}), np.random.default_rng(3)
+    )
     passes = revisit_passes(mapping, cfg.revisits, np.random.default_rng(3))
     assert [p.name for p in passes] == [p.name for p in base] + ["repeat"]
-    for a, b in zip(base, passes):
+    for a, b in zip(base, passes, strict=True):
         np.testing.assert_array_equal(a.xy, b.xy)
         assert a.t0 == b.t0
     rep = passes[-1]
@@ -162,11 +166,16 @@ def test_same_seed_same_world(tiny_world, tmp_path):
         return out
 
     again = tmp_path / "again"
-    subprocess.run([sys.executable, "-m", "reloc.cli.synth", "tiny", "--out", str(again)], check=True, capture_output=True)
+    subprocess.run(
+        [sys.executable, "-m", "reloc.cli.synth", "tiny", "--out", str(again)], check=True, capture_output=True
+    )
     assert digest(again) == digest(tiny_world)
     other = tmp_path / "other"
-    subprocess.run([sys.executable, "-m", "reloc.cli.synth", "tiny", "--out", str(other), "--seed", "1"], check=True,
-                   capture_output=True)  # fmt: skip
+    subprocess.run(
+        [sys.executable, "-m", "reloc.cli.synth", "tiny", "--out", str(other), "--seed", "1"],
+        check=True,
+        capture_output=True,
+    )
     a, b = digest(other), digest(tiny_world)
     assert a["submap_000/images/kf_0000.png"] != b["submap_000/images/kf_0000.png"]
 
@@ -187,10 +196,19 @@ def test_volcano_dem_read_in_parallel_without_touching_home(tmp_path):
     (importing pydataset would unpack its archive there, and concurrent unpacking races)."""
     home = tmp_path / "home"
     home.mkdir()
-    code = ("from reloc.world.terrain import load_dem; z = load_dem('volcano').z; "
-            "print(z.shape, z.min(), z.max(), z.sum())")
-    procs = [subprocess.Popen([sys.executable, "-c", code], env=dict(os.environ, HOME=str(home)), text=True,
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE) for _ in range(3)]  # fmt: skip
+    code = (
+        "from reloc.world.terrain import load_dem; z = load_dem('volcano').z; print(z.shape, z.min(), z.max(), z.sum())"
+    )
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", code],
+            env=dict(os.environ, HOME=str(home)),
+            text=True,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+        )
+        for _ in range(3)
+    ]
     outs = [p.communicate(timeout=120) for p in procs]
     assert [p.returncode for p in procs] == [0, 0, 0], outs
     assert len({out for out, _ in outs}) == 1

@@ -42,7 +42,9 @@ def pack(world: Path, submap: str, dst: Path) -> None:
             f.pop(link, None)
         depth = np.load(src / f.pop("gt_depth_file_path"))
         name = Path(f["file_path"]).stem
-        Image.fromarray(np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)).save(dst / "depth_mm" / f"{name}.png")
+        Image.fromarray(np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)).save(
+            dst / "depth_mm" / f"{name}.png"
+        )
     (dst / "transforms.json").write_text(json.dumps(meta, indent=1))
 
     world_map = json.loads((world / "map.json").read_text())
@@ -58,8 +60,10 @@ def pack(world: Path, submap: str, dst: Path) -> None:
             (dst / "queries" / Path(q["file_path"]).parent).mkdir(parents=True, exist_ok=True)
             shutil.copy(world / q["file_path"], dst / "queries" / q["file_path"])
             keep.append(q)
-    world_meta = {"map": {**world_map, "submaps": [{**entries[0], "path": submap}]},
-                  "queries": {**queries, "queries": keep, "bundle_subset": f"queries relevant to {submap}"}}  # fmt: skip
+    world_meta = {
+        "map": {**world_map, "submaps": [{**entries[0], "path": submap}]},
+        "queries": {**queries, "queries": keep, "bundle_subset": f"queries relevant to {submap}"},
+    }
     (dst / "world.json").write_text(json.dumps(world_meta, indent=1))
     print(f"{submap}: {len(meta['frames'])} keyframes, {len(keep)} queries -> {dst}")
 

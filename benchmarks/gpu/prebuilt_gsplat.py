@@ -19,13 +19,13 @@ import sys
 import time
 from pathlib import Path
 
-SHIM = '''import importlib.util
+SHIM = """import importlib.util
 import torch  # noqa: F401  (the extension links against torch's libraries)
 _spec = importlib.util.spec_from_file_location("gsplat_cuda", {so!r})
 _mod = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(_mod)
 globals().update({{k: getattr(_mod, k) for k in dir(_mod) if not k.startswith("__")}})
-'''
+"""
 
 
 def build(out: Path) -> None:
@@ -69,8 +69,10 @@ def use(site: Path, so: Path) -> None:
         return
     shutil.rmtree(pkg)
     if not list((site / "gsplat" / "cuda" / "csrc").glob("*.cu")):
-        raise SystemExit(f"the prebuilt .so does not render, and {site}/gsplat has no CUDA sources to JIT-build "
-                         "from: install the full gsplat wheel (with gsplat/cuda/csrc)")
+        raise SystemExit(
+            f"the prebuilt .so does not render, and {site}/gsplat has no CUDA sources to JIT-build "
+            "from: install the full gsplat wheel (with gsplat/cuda/csrc)"
+        )
     print("the prebuilt .so does not render: gsplat will JIT-build its extension instead (a few minutes)")
 
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, Type
+from typing import Literal
 
 import numpy as np
 import torch
@@ -23,7 +23,7 @@ from splatmap.submap import TRANSFORMS, Keyframe, Submap, SubmapFormatError, loa
 class MetricSubmapDataParserConfig(DataParserConfig):
     """A metric submap: keyframes + camera-to-submap poses + aggregated LiDAR (+ MVS priors)."""
 
-    _target: Type = field(default_factory=lambda: MetricSubmap)
+    _target: type = field(default_factory=lambda: MetricSubmap)
     data: Path = Path()
     """The submap folder (holding transforms.json)."""
     eval_mode: Literal["interval", "all"] = "interval"
@@ -56,7 +56,9 @@ class MetricSubmap(DataParser):
         if n < 3 and self.config.eval_mode == "interval":
             CONSOLE.print(f"[yellow]{submap.root}: only {n} keyframes; evaluating on the training keyframes")
         indices = split_indices(n, split, self.config.eval_mode, self.config.eval_interval)
-        train = [submap.keyframes[i] for i in split_indices(n, "train", self.config.eval_mode, self.config.eval_interval)]
+        train = [
+            submap.keyframes[i] for i in split_indices(n, "train", self.config.eval_mode, self.config.eval_interval)
+        ]
         kfs = [submap.keyframes[i] for i in indices]
 
         lidar = read_lidar(submap.lidar_path)
@@ -64,14 +66,18 @@ class MetricSubmap(DataParser):
         if self.config.colour_lidar and split == "train":  # only the training split seeds Gaussians
             rgb, seen = colour_points(lidar, train)
             if not seen.any():
-                CONSOLE.print(f"[yellow]{submap.lidar_path}: no LiDAR point is seen by a training keyframe; "
-                              "seed colours will be random")  # fmt: skip
+                CONSOLE.print(
+                    f"[yellow]{submap.lidar_path}: no LiDAR point is seen by a training keyframe; "
+                    "seed colours will be random"
+                )
                 rgb = np.zeros((0, 3), np.uint8)
             elif not seen.all():
                 # Points no keyframe sees (behind the cameras, occluded) take the median colour.
                 rgb[~seen] = np.median(rgb[seen], axis=0).astype(np.uint8)
-                CONSOLE.print(f"{submap.lidar_path}: {int((~seen).sum())} of {len(lidar)} LiDAR points unseen "
-                              "by the training keyframes; they start with the median colour")  # fmt: skip
+                CONSOLE.print(
+                    f"{submap.lidar_path}: {int((~seen).sum())} of {len(lidar)} LiDAR points unseen "
+                    "by the training keyframes; they start with the median colour"
+                )
 
         intr = [kf.intrinsics for kf in kfs]
         c2w = torch.tensor(np.stack([kf.c2w_gl[:3, :4] for kf in kfs]), dtype=torch.float32)
@@ -111,10 +117,12 @@ def _paths(submap: Submap, kfs: list[Keyframe], attr: str) -> list[Path] | None:
     paths = [getattr(kf, attr) for kf in kfs]
     if all(p is None for p in paths):
         return None
-    missing = [kf.name for kf, p in zip(kfs, paths) if p is None]
+    missing = [kf.name for kf, p in zip(kfs, paths, strict=True) if p is None]
     if missing:
-        raise SubmapFormatError(f"{submap.root / TRANSFORMS}: keyframes {missing} have no {attr[:-5]} file while "
-                                "others do; every keyframe needs one (rerun reloc-mvs)")  # fmt: skip
+        raise SubmapFormatError(
+            f"{submap.root / TRANSFORMS}: keyframes {missing} have no {attr[:-5]} file while "
+            "others do; every keyframe needs one (rerun reloc-mvs)"
+        )
     return paths
 
 

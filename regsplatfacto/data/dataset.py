@@ -5,7 +5,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, Type
 
 import numpy as np
 import torch
@@ -34,7 +33,7 @@ def load_prior(path: Path, shape: tuple[int, ...], what: str) -> torch.Tensor:
 class RegDataset(InputDataset):
     """Adds `depth_prior [H, W, 1]` and `normal_prior [H, W, 3]` to a batch when the submap has them."""
 
-    def get_metadata(self, data: Dict) -> Dict:
+    def get_metadata(self, data: dict) -> dict:
         out = {}
         idx = data["image_idx"]
         h, w = data["image"].shape[:2]
@@ -63,7 +62,7 @@ class RegDatamanager(PriorCachingDatamanager, FullImageDatamanager[RegDataset]):
 
 @dataclass
 class RegDatamanagerConfig(FullImageDatamanagerConfig):
-    _target: Type = field(default_factory=lambda: RegDatamanager)
+    _target: type = field(default_factory=lambda: RegDatamanager)
 
     def __post_init__(self):
         # ns-train names the run after `datamanager.data`, which stays unset when the path comes

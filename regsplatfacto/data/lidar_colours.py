@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 from PIL import Image
 
-from splatmap.submap import Keyframe
 from splatmap.camera import c2w_cv_from_gl, project_points
+from splatmap.submap import Keyframe
 
 CELL_PX = 4  # z-buffer cell size for the visibility test
 

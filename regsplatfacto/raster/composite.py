@@ -14,7 +14,7 @@ camera it is seen in; pixels are flat indices into the C*H*W output.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple, Optional
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -86,7 +86,9 @@ def _enumerate_pairs(
     visible, reach, lo, hi = _footprints(means2d, conics, opacities, radii, width, height, tile_size)
     # Depth order within a camera (stable: ties keep the Gaussian order, as gsplat's radix sort).
     order = torch.sort(depths.index_select(0, visible), stable=True).indices
-    order = order.index_select(0, torch.sort(camera.index_select(0, visible).index_select(0, order), stable=True).indices)
+    order = order.index_select(
+        0, torch.sort(camera.index_select(0, visible).index_select(0, order), stable=True).indices
+    )
     visible, reach, lo, hi = (t.index_select(0, order) for t in (visible, reach, lo, hi))
 
     # Rows of each footprint, then on each row the span of the ellipse (padded by one pixel):
@@ -96,9 +98,11 @@ def _enumerate_pairs(
     g = visible.index_select(0, row_g)
     mx, my = (t.contiguous().index_select(0, g) for t in means2d.unbind(-1))
     a, b, c = (t.contiguous().index_select(0, g) for t in conics.unbind(-1))
-    y = lo[:, 1].index_select(0, row_g) + torch.arange(len(g), device=lo.device) - (
-        torch.cumsum(n_rows, 0) - n_rows
-    ).index_select(0, row_g)
+    y = (
+        lo[:, 1].index_select(0, row_g)
+        + torch.arange(len(g), device=lo.device)
+        - (torch.cumsum(n_rows, 0) - n_rows).index_select(0, row_g)
+    )
     dy = my - (y.to(dtype) + 0.5)
     half = torch.sqrt((a * reach.index_select(0, row_g) - (a * c - b * b) * dy * dy).clamp_min(0.0)) / a
     centre = mx - 0.5 + b * dy / a
@@ -164,7 +168,7 @@ class _Composite(torch.autograd.Function):
     def forward(ctx, means2d, conics, opacities, colors, pairs, n_pixels_hw, absgrad):
         width, height, tile_size, n_cameras = n_pixels_hw
         shape = means2d.shape[:-1]
-        flat = lambda t, d=None: t.reshape(-1) if d is None else t.reshape(-1, d)  # noqa: E731
+        flat = lambda t, d=None: t.reshape(-1) if d is None else t.reshape(-1, d)
         m2d, con, op = flat(means2d, 2), flat(conics, 3), flat(opacities)
         col = flat(colors, colors.shape[-1])
         n_pix = n_cameras * height * width
@@ -226,8 +230,10 @@ class _Composite(torch.autograd.Function):
             v_con.reshape(*shape, 3),
             v_op.reshape(shape),
             v_col.reshape(*shape, -1),
-            None, None, None,
-        )  # fmt: skip
+            None,
+            None,
+            None,
+        )
 
 
 def composite(
@@ -243,7 +249,7 @@ def composite(
     n_cameras: int,
     tile_size: int = 16,
     absgrad: bool = False,
-    pairs: Optional[Pairs] = None,
+    pairs: Pairs | None = None,
 ) -> tuple[Tensor, Tensor, Pairs]:
     """Front-to-back compositing of projected Gaussians, differentiable in all float inputs.
 
@@ -264,7 +270,18 @@ def composite(
     """
     if pairs is None:
         with torch.no_grad():
-            pairs = _enumerate_pairs(means2d.reshape(-1, 2), conics.reshape(-1, 3), opacities.reshape(-1),
-                                     depths.reshape(-1), radii.reshape(-1), camera, width, height, tile_size)  # fmt: skip
-    render, alphas = _Composite.apply(means2d, conics, opacities, colors, pairs, (width, height, tile_size, n_cameras), absgrad)
+            pairs = _enumerate_pairs(
+                means2d.reshape(-1, 2),
+                conics.reshape(-1, 3),
+                opacities.reshape(-1),
+                depths.reshape(-1),
+                radii.reshape(-1),
+                camera,
+                width,
+                height,
+                tile_size,
+            )
+    render, alphas = _Composite.apply(
+        means2d, conics, opacities, colors, pairs, (width, height, tile_size, n_cameras), absgrad
+    )
     return render, alphas, pairs

@@ -7,7 +7,7 @@ on depth can be told apart from those on colour (regsplatfacto's densification s
 
 from __future__ import annotations
 
-from typing import Dict, Literal, Optional, Tuple
+from typing import Literal
 
 import torch
 from torch import Tensor
@@ -48,18 +48,18 @@ def rasterization(
     far_plane: float = 1e10,
     radius_clip: float = 0.0,
     eps2d: float = EPS2D,
-    sh_degree: Optional[int] = None,
+    sh_degree: int | None = None,
     packed: bool = True,
     tile_size: int = 16,
-    backgrounds: Optional[Tensor] = None,
+    backgrounds: Tensor | None = None,
     render_mode: RenderMode = "RGB",
     sparse_grad: bool = False,
     absgrad: bool = False,
     rasterize_mode: Literal["classic", "antialiased"] = "classic",
     channel_chunk: int = 32,
-    covars: Optional[Tensor] = None,
+    covars: Tensor | None = None,
     backend: Backend = "auto",
-) -> Tuple[Tensor, Tensor, Dict]:
+) -> tuple[Tensor, Tensor, dict]:
     """`gsplat.rasterization` (1.4.0 signature and return) on any device.
 
     `backend="auto"` runs gsplat's CUDA path when `means` is on a CUDA device and
@@ -71,11 +71,21 @@ def rasterization(
     if gsplat_backend and sh_degree is not None:
         colors, sh_degree = _sh_colors_gsplat(means, colors, viewmats, sh_degree), None
     kwargs = dict(
-        near_plane=near_plane, far_plane=far_plane, radius_clip=radius_clip, eps2d=eps2d, sh_degree=sh_degree,
-        packed=packed, tile_size=tile_size, backgrounds=backgrounds, render_mode=render_mode,
-        sparse_grad=sparse_grad, absgrad=absgrad, rasterize_mode=rasterize_mode, channel_chunk=channel_chunk,
+        near_plane=near_plane,
+        far_plane=far_plane,
+        radius_clip=radius_clip,
+        eps2d=eps2d,
+        sh_degree=sh_degree,
+        packed=packed,
+        tile_size=tile_size,
+        backgrounds=backgrounds,
+        render_mode=render_mode,
+        sparse_grad=sparse_grad,
+        absgrad=absgrad,
+        rasterize_mode=rasterize_mode,
+        channel_chunk=channel_chunk,
         covars=covars,
-    )  # fmt: skip
+    )
     if gsplat_backend:
         import gsplat  # imported here: nothing of gsplat's CUDA side is loaded on CPU-only paths
 
@@ -99,7 +109,7 @@ def _sh_colors_gsplat(means: Tensor, coeffs: Tensor, viewmats: Tensor, sh_degree
     return torch.clamp_min(spherical_harmonics(sh_degree, dirs, shs) + 0.5, 0.0)
 
 
-def render_expected_depth(meta: Dict, backend: Backend = "auto") -> Tuple[Tensor, Tensor, Tensor]:
+def render_expected_depth(meta: dict, backend: Backend = "auto") -> tuple[Tensor, Tensor, Tensor]:
     """Expected depth of the Gaussians a `rasterization` call projected, composited in a pass of its own.
 
     Args:
@@ -132,7 +142,17 @@ def render_expected_depth(meta: Dict, backend: Backend = "auto") -> Tuple[Tensor
         if camera is None:  # unpacked [C, N]
             camera = torch.arange(c, device=means2d.device).repeat_interleave(means2d.shape[1])
         render, alpha, _ = composite(
-            means2d, meta["conics"], meta["opacities"], depths, meta["radii"], meta["depths"], camera,
-            width, height, c, tile_size=meta["tile_size"], pairs=meta["pairs"],
-        )  # fmt: skip
+            means2d,
+            meta["conics"],
+            meta["opacities"],
+            depths,
+            meta["radii"],
+            meta["depths"],
+            camera,
+            width,
+            height,
+            c,
+            tile_size=meta["tile_size"],
+            pairs=meta["pairs"],
+        )
     return render / alpha.clamp(min=1e-10), alpha, means2d

@@ -6,7 +6,7 @@ Frames: `means` are in the world frame; `viewmats` are world-to-camera in OpenCV
 
 from __future__ import annotations
 
-from typing import NamedTuple, Optional
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -23,17 +23,23 @@ class Projection(NamedTuple):
     means2d: Tensor  # [C, N, 2] pixel coordinates
     depths: Tensor  # [C, N] camera-space z
     conics: Tensor  # [C, N, 3] upper triangle (a, b, c) of the inverse blurred 2D covariance
-    compensations: Optional[Tensor]  # [C, N] sqrt(det(S) / det(S + eps2d I)), antialiased mode
+    compensations: Tensor | None  # [C, N] sqrt(det(S) / det(S + eps2d I)), antialiased mode
 
 
 def quat_to_rotmat(quats: Tensor) -> Tensor:
     """Rotation matrices `[..., 3, 3]` from (not necessarily unit) wxyz quaternions `[..., 4]`."""
     w, x, y, z = torch.nn.functional.normalize(quats, dim=-1).unbind(-1)
     rows = (
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    )  # fmt: skip
+        1 - 2 * (y * y + z * z),
+        2 * (x * y - w * z),
+        2 * (x * z + w * y),
+        2 * (x * y + w * z),
+        1 - 2 * (x * x + z * z),
+        2 * (y * z - w * x),
+        2 * (x * z - w * y),
+        2 * (y * z + w * x),
+        1 - 2 * (x * x + y * y),
+    )
     return torch.stack(rows, dim=-1).reshape(quats.shape[:-1] + (3, 3))
 
 
@@ -45,8 +51,8 @@ def covariances_world(quats: Tensor, scales: Tensor) -> Tensor:
 
 def project_gaussians(
     means: Tensor,
-    quats: Optional[Tensor],
-    scales: Optional[Tensor],
+    quats: Tensor | None,
+    scales: Tensor | None,
     viewmats: Tensor,
     Ks: Tensor,
     width: int,
@@ -56,7 +62,7 @@ def project_gaussians(
     far_plane: float = 1e10,
     radius_clip: float = 0.0,
     calc_compensations: bool = False,
-    covars: Optional[Tensor] = None,
+    covars: Tensor | None = None,
 ) -> Projection:
     """Project Gaussians `means [N,3]`, `quats [N,4]`, `scales [N,3]` into cameras
     `viewmats [C,4,4]` (world-to-camera, OpenCV) with intrinsics `Ks [C,3,3]`.

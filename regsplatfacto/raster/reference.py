@@ -3,7 +3,7 @@
 
 from __future__ import annotations
 
-from typing import Dict, Literal, Optional, Tuple
+from typing import Literal
 
 import torch
 from torch import Tensor
@@ -29,10 +29,10 @@ def rasterization_torch(
     far_plane: float = 1e10,
     radius_clip: float = 0.0,
     eps2d: float = EPS2D,
-    sh_degree: Optional[int] = None,
+    sh_degree: int | None = None,
     packed: bool = True,
     tile_size: int = 16,
-    backgrounds: Optional[Tensor] = None,
+    backgrounds: Tensor | None = None,
     render_mode: RenderMode = "RGB",
     sparse_grad: bool = False,
     absgrad: bool = False,
@@ -40,8 +40,8 @@ def rasterization_torch(
     channel_chunk: int = 32,
     distributed: bool = False,
     camera_model: Literal["pinhole", "ortho", "fisheye"] = "pinhole",
-    covars: Optional[Tensor] = None,
-) -> Tuple[Tensor, Tensor, Dict]:
+    covars: Tensor | None = None,
+) -> tuple[Tensor, Tensor, dict]:
     """Render Gaussians into C pinhole cameras; see `gsplat.rasterization` for the arguments.
 
     Shapes: `means [N,3]` (world), `quats [N,4]` (wxyz, any norm), `scales [N,3]`, `opacities [N]`,
@@ -76,10 +76,20 @@ def rasterization_torch(
         )
 
     proj = project_gaussians(
-        means, quats, scales, viewmats, Ks, width, height, eps2d=eps2d, near_plane=near_plane,
-        far_plane=far_plane, radius_clip=radius_clip, calc_compensations=rasterize_mode == "antialiased",
+        means,
+        quats,
+        scales,
+        viewmats,
+        Ks,
+        width,
+        height,
+        eps2d=eps2d,
+        near_plane=near_plane,
+        far_plane=far_plane,
+        radius_clip=radius_clip,
+        calc_compensations=rasterize_mode == "antialiased",
         covars=covars,
-    )  # fmt: skip
+    )
     opac = opacities[None, :].expand(c, n)
     if proj.compensations is not None:
         opac = opac * proj.compensations
@@ -101,8 +111,16 @@ def rasterization_torch(
     camera_ids = gaussian_ids = None
     if packed:
         camera_ids, gaussian_ids = torch.nonzero(radii > 0, as_tuple=True)
-        radii, means2d, depths = radii[camera_ids, gaussian_ids], means2d[camera_ids, gaussian_ids], depths[camera_ids, gaussian_ids]
-        conics, opac, feats = conics[camera_ids, gaussian_ids], opac[camera_ids, gaussian_ids], feats[camera_ids, gaussian_ids]
+        radii, means2d, depths = (
+            radii[camera_ids, gaussian_ids],
+            means2d[camera_ids, gaussian_ids],
+            depths[camera_ids, gaussian_ids],
+        )
+        conics, opac, feats = (
+            conics[camera_ids, gaussian_ids],
+            opac[camera_ids, gaussian_ids],
+            feats[camera_ids, gaussian_ids],
+        )
         camera = camera_ids
 
     render, alphas, pairs = composite(

@@ -13,8 +13,9 @@ from __future__ import annotations
 import dataclasses
 import sys
 import typing
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence, TypeVar
+from typing import Any, TypeVar
 
 import tyro
 import yaml
@@ -53,8 +54,10 @@ def _flatten(data: dict, cls: type, prefix: str, path: Path) -> list[str]:
     for key, value in data.items():
         name = str(key).replace("_", "-")
         if name not in options:
-            raise ConfigFileError(f"{path}: `{prefix}{name}` is not an option here; the options at "
-                                  f"{prefix.rstrip('.') or 'the top level'} are {sorted(options)}")  # fmt: skip
+            raise ConfigFileError(
+                f"{path}: `{prefix}{name}` is not an option here; the options at "
+                f"{prefix.rstrip('.') or 'the top level'} are {sorted(options)}"
+            )
         flag = f"--{prefix}{name}"
         if isinstance(value, dict):
             if not (isinstance(options[name], type) and dataclasses.is_dataclass(options[name])):

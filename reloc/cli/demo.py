@@ -75,8 +75,16 @@ from reloc.world.config import PRESETS
 from splatmap.mapdata import load_map
 from splatmap.submap import SubmapFormatError
 
-STAGE_ERRORS = (StageError, SubmapFormatError, NotEnoughSourceViews, IndexFormatError, MissingWeightsError,
-                WeightsFormatError, ValueError, FileNotFoundError)
+STAGE_ERRORS = (
+    StageError,
+    SubmapFormatError,
+    NotEnoughSourceViews,
+    IndexFormatError,
+    MissingWeightsError,
+    WeightsFormatError,
+    ValueError,
+    FileNotFoundError,
+)
 """What a stage raises for bad inputs: reported as the commands report them, without a traceback."""
 
 
@@ -127,8 +135,13 @@ def train_stage(cmd: DemoCommand, method: str, data: Path, runs: Path, device: s
 def eval_config(cmd: DemoCommand, device: str) -> EvalConfig:
     """The evaluation's settings: candidates, device, and the profile's 6DGS modules trained on the way."""
     profile = cmd.settings()
-    return EvalConfig(top_k=cmd.top_k, device=device, train_missing=True, sixdgs=copy.deepcopy(profile.sixdgs),
-                      sixdgs_train=copy.deepcopy(profile.sixdgs_train))
+    return EvalConfig(
+        top_k=cmd.top_k,
+        device=device,
+        train_missing=True,
+        sixdgs=copy.deepcopy(profile.sixdgs),
+        sixdgs_train=copy.deepcopy(profile.sixdgs_train),
+    )
 
 
 def pick_submaps(queries_file: Path, count: int = 1) -> list[str]:
@@ -147,8 +160,10 @@ def write_eval_queries(queries_file: Path, submaps: list[str], out: Path) -> int
     meta = json.loads(queries_file.read_text())
     keep = [q for q in meta["queries"] if set(q.get("relevant_submaps", [])) & set(submaps)]
     if not keep:
-        raise StageError(f"{queries_file}: no query lists any of {submaps} in its relevant_submaps, so none can be "
-                         "localized against them; choose other --submaps")
+        raise StageError(
+            f"{queries_file}: no query lists any of {submaps} in its relevant_submaps, so none can be "
+            "localized against them; choose other --submaps"
+        )
     out.write_text(json.dumps({**meta, "queries": keep, "demo_subset": f"queries relevant to {submaps}"}, indent=1))
     return len(keep)
 
@@ -183,8 +198,12 @@ def run_demo(cmd: DemoCommand, console: Console) -> dict:
         if cmd.preset not in PRESETS:
             raise StageError(f"--preset {cmd.preset!r}: not a reloc-synth preset; these are: {', '.join(PRESETS)}")
         synth_cfg = SynthStage(world, copy.deepcopy(PRESETS[cmd.preset][1]), cmd.preset)
-        stages.run("world", lambda: synth_cli.show(synth(synth_cfg), synth_cfg, console), done=world / "manifest.json",
-                   show=f"reloc-synth {cmd.preset} --out {world}")
+        stages.run(
+            "world",
+            lambda: synth_cli.show(synth(synth_cfg), synth_cfg, console),
+            done=world / "manifest.json",
+            show=f"reloc-synth {cmd.preset} --out {world}",
+        )
     elif not (world / "map.json").is_file():
         raise StageError(f"--world {world}: holds no map.json")
     validate_cfg = ValidateStage(world)
@@ -203,24 +222,47 @@ def run_demo(cmd: DemoCommand, console: Console) -> dict:
     for s in submaps:
         for m in cmd.methods:
             stage = train_stage(cmd, m, world / s, runs, device)
-            stages.run(f"train {m} {s}", lambda stage=stage: train(stage), done=latest_run(runs, s, m),
-                       show="$ ns-train " + " ".join(ns_train_argv(stage)))
+            stages.run(
+                f"train {m} {s}",
+                lambda stage=stage: train(stage),
+                done=latest_run(runs, s, m),
+                show="$ ns-train " + " ".join(ns_train_argv(stage)),
+            )
             configs.append(latest_run(runs, s, m))
     recon_cfg = ReconStage(configs, out / "recon.json")
     stages.run("recon", lambda: console.print(recon_cli.table_i(recon(recon_cfg))), done=recon_cfg.out)
     index_cfg = IndexStage(world, cmd.descriptor, out=out / "index", device=device)
     stages.run("index", lambda: index_cli.show(*index(index_cfg), console), done=out / "index" / "index.faiss")
-    retrieve_cfg = RetrieveStage(world, world / "queries.json", out / "retrieval.json", index=out / "index",
-                                 device=device)
-    stages.run("retrieve", lambda: retrieve_cli.show(retrieve(retrieve_cfg), retrieve_cfg, console), done=retrieve_cfg.out)
+    retrieve_cfg = RetrieveStage(
+        world, world / "queries.json", out / "retrieval.json", index=out / "index", device=device
+    )
+    stages.run(
+        "retrieve", lambda: retrieve_cli.show(retrieve(retrieve_cfg), retrieve_cfg, console), done=retrieve_cfg.out
+    )
     n_eval = write_eval_queries(world / "queries.json", submaps, out / "queries_eval.json")
-    eval_cfg = EvalStage(world, retrieve_cfg.out, [runs], out / "eval", out / "queries_eval.json", list(cmd.methods),
-                         recon_cfg.out, cmd.panels, eval_config(cmd, device))
+    eval_cfg = EvalStage(
+        world,
+        retrieve_cfg.out,
+        [runs],
+        out / "eval",
+        out / "queries_eval.json",
+        list(cmd.methods),
+        recon_cfg.out,
+        cmd.panels,
+        eval_config(cmd, device),
+    )
     stages.run("eval", lambda: eval_cli.show(evaluate(eval_cfg), eval_cfg, console))
-    record = {"world": str(world), "submaps": submaps, "methods": cmd.methods, "steps": cmd.settings().schedule.steps,
-              "device": device, "eval_queries": n_eval, "stage_seconds": stages.timings,
-              "seconds": round(time.perf_counter() - start, 1),
-              "settings": json.loads(json.dumps(asdict(cmd), default=str))}
+    record = {
+        "world": str(world),
+        "submaps": submaps,
+        "methods": cmd.methods,
+        "steps": cmd.settings().schedule.steps,
+        "device": device,
+        "eval_queries": n_eval,
+        "stage_seconds": stages.timings,
+        "seconds": round(time.perf_counter() - start, 1),
+        "settings": json.loads(json.dumps(asdict(cmd), default=str)),
+    }
     (out / "demo.json").write_text(json.dumps(record, indent=1) + "\n")
     return record
 
@@ -236,10 +278,15 @@ def results_table(summary: dict) -> Table:
         r = recon.get(variant, {})
         for i, (estimator, rec) in enumerate(estimators.items()):
             med = summary["median_errors"][variant][estimator]
-            table.add_row(variant if i == 0 else "", f"{r['chamfer']:.3f}" if r and i == 0 else "",
-                          f"{r['psnr']:.2f}" if r and i == 0 else "", estimator, *(f"{rec[k]:.3f}" for k in keys),
-                          "–" if med["t_m"] is None else f"{med['t_m']:.2f}",
-                          "–" if med["r_deg"] is None else f"{med['r_deg']:.1f}")
+            table.add_row(
+                variant if i == 0 else "",
+                f"{r['chamfer']:.3f}" if r and i == 0 else "",
+                f"{r['psnr']:.2f}" if r and i == 0 else "",
+                estimator,
+                *(f"{rec[k]:.3f}" for k in keys),
+                "–" if med["t_m"] is None else f"{med['t_m']:.2f}",
+                "–" if med["r_deg"] is None else f"{med['r_deg']:.1f}",
+            )
     return table
 
 

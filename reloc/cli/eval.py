@@ -21,14 +21,22 @@ from splatmap.submap import SubmapFormatError
 def recall_table(summary: dict) -> Table:
     """Per (variant, method): recall by the confidence pick / the best of the top-K, median errors."""
     keys = list(summary["thresholds"])
-    table = Table(title=f"{summary['queries']} queries, top-{summary['top_k']} candidates (recall: confidence pick / best of top-K)")
+    table = Table(
+        title=f"{summary['queries']} queries, top-{summary['top_k']} candidates "
+        "(recall: confidence pick / best of top-K)"
+    )
     for col in ["variant", "method", *(f"R@{k}" for k in keys), "median t m", "median R °"]:
         table.add_column(col, justify="right")
     for variant, methods in summary["recall"].items():
         for method, rec in methods.items():
             best, med = summary["recall_best_of_top_k"][variant][method], summary["median_errors"][variant][method]
-            table.add_row(variant, method, *(f"{rec[k]:.3f} / {best[k]:.3f}" for k in keys),
-                          "–" if med["t_m"] is None else f"{med['t_m']:.2f}", "–" if med["r_deg"] is None else f"{med['r_deg']:.1f}")
+            table.add_row(
+                variant,
+                method,
+                *(f"{rec[k]:.3f} / {best[k]:.3f}" for k in keys),
+                "–" if med["t_m"] is None else f"{med['t_m']:.2f}",
+                "–" if med["r_deg"] is None else f"{med['r_deg']:.1f}",
+            )
     return table
 
 

@@ -15,9 +15,11 @@ from splatmap.submap import SubmapFormatError
 
 
 def show(out: Path, meta: dict, console: Console) -> None:
-    console.print(f"{meta['frames']} keyframes of {meta['submaps']} submaps, {meta['descriptor']} ({meta['dim']}-d, "
-                  f"{meta['image_size'][1]}x{meta['image_size'][0]} px), {meta['index']['kind']} index, "
-                  f"{meta['build_seconds']:.1f} s → {out}")
+    console.print(
+        f"{meta['frames']} keyframes of {meta['submaps']} submaps, {meta['descriptor']} ({meta['dim']}-d, "
+        f"{meta['image_size'][1]}x{meta['image_size'][0]} px), {meta['index']['kind']} index, "
+        f"{meta['build_seconds']:.1f} s → {out}"
+    )
 
 
 def main() -> None:

@@ -26,29 +26,57 @@ def _fmt(x, spec: str) -> str:
 def run_with_progress(cfg: MVSStage, console: Console) -> dict:
     """`mvs(cfg)` with a progress bar over the keyframes."""
     frames = sum(len(json.loads((d / TRANSFORMS).read_text()).get("frames", [])) for d in mvs_submaps(cfg))
-    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-               TimeRemainingColumn())
+    columns = (
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+    )
     with Progress(*columns, console=console) as progress:
         task = progress.add_task(f"{cfg.backend} depth", total=frames)
-        return mvs(cfg, on_frame=lambda d, _: progress.update(task, advance=1, description=f"{cfg.backend} depth: {d.name}"))
+        return mvs(
+            cfg, on_frame=lambda d, _: progress.update(task, advance=1, description=f"{cfg.backend} depth: {d.name}")
+        )
 
 
 def show(report: dict, console: Console) -> None:
     """Per submap: timing, validity and (synthetic worlds) accuracy; then all submaps'."""
     table = Table(title=f"reloc-mvs ({report['backend']}) on {report['map']}")
-    for col in ("submap", "keyframes", "computed", "s / frame", "valid", "AbsRel", "RMSE m", "δ<1.25", "complete", "normal °"):
+    for col in (
+        "submap",
+        "keyframes",
+        "computed",
+        "s / frame",
+        "valid",
+        "AbsRel",
+        "RMSE m",
+        "δ<1.25",
+        "complete",
+        "normal °",
+    ):
         table.add_column(col, justify="right")
     for s in report["submaps"]:
         a = s.get("accuracy", {})
-        table.add_row(s["submap"], str(s["keyframes"]), str(s["computed"]), _fmt(s["seconds_per_frame"], ".2f"),
-                      f"{s['valid']:.1%}", _fmt(a.get("abs_rel"), ".4f"), _fmt(a.get("rmse_m"), ".3f"),
-                      _fmt(a.get("delta1"), ".3f"), _fmt(a.get("completeness"), ".1%"),
-                      _fmt(a.get("normal_mean_angle_deg"), ".1f"))
+        table.add_row(
+            s["submap"],
+            str(s["keyframes"]),
+            str(s["computed"]),
+            _fmt(s["seconds_per_frame"], ".2f"),
+            f"{s['valid']:.1%}",
+            _fmt(a.get("abs_rel"), ".4f"),
+            _fmt(a.get("rmse_m"), ".3f"),
+            _fmt(a.get("delta1"), ".3f"),
+            _fmt(a.get("completeness"), ".1%"),
+            _fmt(a.get("normal_mean_angle_deg"), ".1f"),
+        )
     console.print(table)
     if "accuracy" in report:
         a = report["accuracy"]
-        console.print(f"all submaps: AbsRel {a['abs_rel']:.4f}, RMSE {a['rmse_m']:.3f} m, δ<1.25 {a['delta1']:.3f}, "
-                      f"completeness {a['completeness']:.1%}")
+        console.print(
+            f"all submaps: AbsRel {a['abs_rel']:.4f}, RMSE {a['rmse_m']:.3f} m, δ<1.25 {a['delta1']:.3f}, "
+            f"completeness {a['completeness']:.1%}"
+        )
 
 
 def main() -> None:

@@ -19,8 +19,15 @@ def table_i(results: dict) -> Table:
     for col in ("method", "submaps", "Chamfer (m) ↓", "PSNR ↑", "SSIM ↑", "LPIPS ↓", "Gaussians"):
         table.add_column(col, justify="right")
     for r in table_i_rows(results):
-        table.add_row(r["label"], str(r["submaps"]), f"{r['chamfer']:.3f}", f"{r['psnr']:.2f}", f"{r['ssim']:.3f}",
-                      "n/a" if r["lpips"] is None else f"{r['lpips']:.3f}", f"{r['gaussians']:,.0f}")
+        table.add_row(
+            r["label"],
+            str(r["submaps"]),
+            f"{r['chamfer']:.3f}",
+            f"{r['psnr']:.2f}",
+            f"{r['ssim']:.3f}",
+            "n/a" if r["lpips"] is None else f"{r['lpips']:.3f}",
+            f"{r['gaussians']:,.0f}",
+        )
     return table
 
 

@@ -28,8 +28,10 @@ def summary_table(summary: dict, title: str) -> Table:
         ("recall@1 (chance)", f"{fmt(summary['recall@1'])} ({fmt(summary['chance_recall@1'])})"),
         ("recall@5 (chance)", f"{fmt(summary['recall@5'])} ({fmt(summary['chance_recall@5'])})"),
         ("hard negatives", str(negatives["count"])),
-        ("mean top-1 score: positives / hard negatives",
-         f"{score(summary['positives_top1_score'])} / {score(negatives['top1_score'])}"),
+        (
+            "mean top-1 score: positives / hard negatives",
+            f"{score(summary['positives_top1_score'])} / {score(negatives['top1_score'])}",
+        ),
         ("ms per query (median)", f"{summary['ms_per_query']['median']:.1f}" if summary["ms_per_query"] else "n/a"),
     ]
     for row in rows:

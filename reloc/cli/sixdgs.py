@@ -22,8 +22,10 @@ def main() -> None:
     except (SubmapFormatError, MissingWeightsError, WeightsFormatError, ValueError, FileNotFoundError) as err:
         console.print(f"[red]reloc-6dgs: {err}")
         sys.exit(1)
-    console.print(f"6DGS module of {r['submap']}: {r['rays']:,} rays from {r['casting_gaussians']:,} Gaussians "
-                  f"(of {r['gaussians']:,}), {r['keyframes']} keyframes → {r['out']}")
+    console.print(
+        f"6DGS module of {r['submap']}: {r['rays']:,} rays from {r['casting_gaussians']:,} Gaussians "
+        f"(of {r['gaussians']:,}), {r['keyframes']} keyframes → {r['out']}"
+    )
 
 
 if __name__ == "__main__":

@@ -19,14 +19,22 @@ def show(result: dict, cfg: ValidateStage, console: Console) -> None:
     for col in ("submap", "train / eval keyframes", "image", "LiDAR points", "coloured", "extent (m)", "priors"):
         table.add_column(col, justify="right")
     for s in result["submaps"]:
-        table.add_row(s["submap"], f"{s['train']} / {s['eval']}", f"{s['width']}x{s['height']}",
-                      f"{s['lidar_points']:,}", "yes" if s["coloured"] else "no",
-                      " x ".join(f"{e:.0f}" for e in s["extent_m"]), ", ".join(s["priors"]) or "-")
+        table.add_row(
+            s["submap"],
+            f"{s['train']} / {s['eval']}",
+            f"{s['width']}x{s['height']}",
+            f"{s['lidar_points']:,}",
+            "yes" if s["coloured"] else "no",
+            " x ".join(f"{e:.0f}" for e in s["extent_m"]),
+            ", ".join(s["priors"]) or "-",
+        )
     console.print(table)
     q = result["queries"]
     if q is not None:
         summary = ", ".join(f"{k or 'unlabelled'}: {n}" for k, n in q["by_revisit"].items())
-        console.print(f"{q['count']} queries ({summary}); {q['hard_negatives']} with no relevant submap (hard negatives)")
+        console.print(
+            f"{q['count']} queries ({summary}); {q['hard_negatives']} with no relevant submap (hard negatives)"
+        )
 
 
 def main() -> None:

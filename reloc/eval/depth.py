@@ -27,24 +27,34 @@ class DepthErrors:
     normal_below_10deg: int = 0
 
     @classmethod
-    def of(cls, depth: np.ndarray, gt: np.ndarray, normals: np.ndarray | None = None,
-           gt_normals: np.ndarray | None = None) -> "DepthErrors":
+    def of(
+        cls, depth: np.ndarray, gt: np.ndarray, normals: np.ndarray | None = None, gt_normals: np.ndarray | None = None
+    ) -> DepthErrors:
         """depth, gt: `[H, W]` z-depth in metres, 0 = invalid; normals `[H, W, 3]` unit, 0 = invalid."""
         if depth.shape != gt.shape:
             raise ValueError(f"depth {depth.shape} and ground truth {gt.shape} differ in size")
         has_gt = gt > 0
         both = has_gt & (depth > 0)
         d, g = depth[both].astype(np.float64), gt[both].astype(np.float64)
-        e = cls(int(has_gt.sum()), int(both.sum()), float((np.abs(d - g) / g).sum()), float(((d - g) ** 2).sum()),
-                int((np.maximum(d / g, g / d) < 1.25).sum()))  # fmt: skip
+        e = cls(
+            int(has_gt.sum()),
+            int(both.sum()),
+            float((np.abs(d - g) / g).sum()),
+            float(((d - g) ** 2).sum()),
+            int((np.maximum(d / g, g / d) < 1.25).sum()),
+        )
         if normals is not None and gt_normals is not None:
             ok = (np.linalg.norm(normals, axis=-1) > 0.5) & (np.linalg.norm(gt_normals, axis=-1) > 0.5)
             cos = np.clip((normals[ok] * gt_normals[ok]).sum(-1), -1.0, 1.0)
             angle = np.degrees(np.arccos(cos))
-            e.normal_pixels, e.normal_angle_deg, e.normal_below_10deg = int(ok.sum()), float(angle.sum()), int((angle < 10).sum())
+            e.normal_pixels, e.normal_angle_deg, e.normal_below_10deg = (
+                int(ok.sum()),
+                float(angle.sum()),
+                int((angle < 10).sum()),
+            )
         return e
 
-    def __add__(self, other: "DepthErrors") -> "DepthErrors":
+    def __add__(self, other: DepthErrors) -> DepthErrors:
         return DepthErrors(*(getattr(self, f.name) + getattr(other, f.name) for f in fields(self)))
 
     def summary(self) -> dict:

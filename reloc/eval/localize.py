@@ -14,24 +14,24 @@ from __future__ import annotations
 import json
 import time
 from collections import OrderedDict
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Iterator, Optional
 
 import numpy as np
 import torch
 from PIL import Image
 from rich.progress import Progress
 
-from splatmap.camera import c2w_cv_from_gl, c2w_gl_from_cv
 from reloc.eval.pose_recall import pose_errors
-from splatmap.mapdata import Query, SubmapEntry, load_map, load_queries
 from reloc.pose.estimator import Candidate, PoseEstimator, PoseResult, QueryImage
 from reloc.pose.estimators import ESTIMATORS, EstimatorContext, make_estimator
 from reloc.pose.pnp import PnPConfig, Reference
 from reloc.pose.refine import RefineConfig
 from reloc.pose.sixdgs import SixDGSConfig
 from reloc.pose.sixdgs_train import TrainConfig
+from splatmap.camera import c2w_cv_from_gl, c2w_gl_from_cv
+from splatmap.mapdata import Query, SubmapEntry, load_map, load_queries
 
 METHODS = tuple(ESTIMATORS)
 """The registered methods (`reloc.pose.estimators.ESTIMATORS`)."""
@@ -108,8 +108,15 @@ class TrainedSubmap:
         from nerfstudio.cameras.cameras import Cameras
 
         c2w_gl = torch.tensor(c2w_gl_from_cv(np.asarray(c2w_cv, np.float64))[:3], dtype=torch.float32)
-        cam = Cameras(camera_to_worlds=c2w_gl[None], fx=float(K[0, 0]), fy=float(K[1, 1]), cx=float(K[0, 2]),
-                      cy=float(K[1, 2]), width=int(width), height=int(height))  # fmt: skip
+        cam = Cameras(
+            camera_to_worlds=c2w_gl[None],
+            fx=float(K[0, 0]),
+            fy=float(K[1, 1]),
+            cx=float(K[0, 2]),
+            cy=float(K[1, 2]),
+            width=int(width),
+            height=int(height),
+        )
         return self._render(cam)
 
     def reference(self, frame: str) -> Reference:
@@ -155,7 +162,7 @@ class TrainedSubmaps:
     def variants(self) -> list[str]:
         return sorted({v for _, v in self.runs})
 
-    def get(self, name: str, variant: str) -> Optional[TrainedSubmap]:
+    def get(self, name: str, variant: str) -> TrainedSubmap | None:
         """Submap `name` as trained by `variant`, None when there is no such run."""
         if (name, variant) not in self.runs:
             return None
@@ -171,9 +178,16 @@ def _records(path: Path) -> Iterator[dict]:
                 yield json.loads(line)
 
 
-def evaluate(map_root: Path, retrieval: Path, run_folders: list[Path], out: Path, cfg: EvalConfig = EvalConfig(),
-             queries_file: Optional[Path] = None, variants: Optional[list[str]] = None,
-             submaps: Optional[TrainedSubmaps] = None) -> list[dict]:  # fmt: skip
+def evaluate(
+    map_root: Path,
+    retrieval: Path,
+    run_folders: list[Path],
+    out: Path,
+    cfg: EvalConfig = EvalConfig(),
+    queries_file: Path | None = None,
+    variants: list[str] | None = None,
+    submaps: TrainedSubmaps | None = None,
+) -> list[dict]:
     """Run (or resume) the evaluation; returns every record of `out/results.jsonl`. `submaps`: the
     loaded runs to use (and share with `render_panels`), by default loaded from `run_folders`."""
     out.mkdir(parents=True, exist_ok=True)
@@ -208,8 +222,14 @@ def evaluate(map_root: Path, retrieval: Path, run_folders: list[Path], out: Path
             priors = done.get((variant, estimator.prior_method, qname)) if estimator.prior_method else None
             candidates = _localize(q, by_query[qname], variant, estimator, submaps, cfg, priors)
             done[(variant, method, qname)] = candidates
-            record = {"variant": variant, "method": method, "query": qname, "revisit": q.revisit,
-                      "relevant_submaps": list(q.relevant_submaps), "candidates": candidates}  # fmt: skip
+            record = {
+                "variant": variant,
+                "method": method,
+                "query": qname,
+                "revisit": q.revisit,
+                "relevant_submaps": list(q.relevant_submaps),
+                "candidates": candidates,
+            }
             sink.write(json.dumps(record) + "\n")
             sink.flush()
             bar.advance(task)
@@ -224,8 +244,15 @@ def _prior(row: dict) -> PoseResult:
     return PoseResult(None, row["confidence"], failure=row["failure"], timings=timings)
 
 
-def _localize(q: Query, retrieved: dict, variant: str, estimator: PoseEstimator, submaps: TrainedSubmaps,
-              cfg: EvalConfig, priors: Optional[list[dict]] = None) -> list[dict]:  # fmt: skip
+def _localize(
+    q: Query,
+    retrieved: dict,
+    variant: str,
+    estimator: PoseEstimator,
+    submaps: TrainedSubmaps,
+    cfg: EvalConfig,
+    priors: list[dict] | None = None,
+) -> list[dict]:
     """One record's candidates. `priors`: the candidates of this query by `estimator.prior_method`
     when this evaluation has them; their results are the estimator's `prior` instead of being made
     again, and their time counts in the record's."""
@@ -234,9 +261,18 @@ def _localize(q: Query, retrieved: dict, variant: str, estimator: PoseEstimator,
     known = {row["submap"]: row for row in priors or [] if row["ms"] is not None}
     rows = []
     for cand in retrieved["candidates"][: cfg.top_k]:
-        row = {"rank": cand["rank"], "submap": cand["submap"], "relevant": cand["submap"] in q.relevant_submaps,
-               "ok": False, "t_err_m": None, "r_err_deg": None, "confidence": 0.0, "ms": None, "failure": "",
-               "c2w_cv": None}  # fmt: skip
+        row = {
+            "rank": cand["rank"],
+            "submap": cand["submap"],
+            "relevant": cand["submap"] in q.relevant_submaps,
+            "ok": False,
+            "t_err_m": None,
+            "r_err_deg": None,
+            "confidence": 0.0,
+            "ms": None,
+            "failure": "",
+            "c2w_cv": None,
+        }
         sm = submaps.get(cand["submap"], variant)
         if sm is None:
             row["failure"] = f"no {variant} run of {cand['submap']}"
@@ -253,8 +289,13 @@ def _localize(q: Query, retrieved: dict, variant: str, estimator: PoseEstimator,
             row["refine"] = result.diagnostics["rounds"]
         if result.ok:
             t, r = pose_errors(result.c2w_cv, sm.entry.T_world_submap, gt)
-            row.update(ok=True, t_err_m=t, r_err_deg=r, confidence=float(result.confidence),
-                       c2w_cv=np.asarray(result.c2w_cv).tolist())
+            row.update(
+                ok=True,
+                t_err_m=t,
+                r_err_deg=r,
+                confidence=float(result.confidence),
+                c2w_cv=np.asarray(result.c2w_cv).tolist(),
+            )
         else:
             row["failure"] = result.failure
         rows.append(row)

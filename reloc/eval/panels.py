@@ -12,20 +12,25 @@ from __future__ import annotations
 import textwrap
 from collections import defaultdict
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 from PIL import Image
 from rich.progress import track
 
-from splatmap.camera import c2w_cv_from_gl, invert_rigid
 from reloc.eval.localize import TrainedSubmaps
 from reloc.eval.pose_recall import pick
+from splatmap.camera import c2w_cv_from_gl, invert_rigid
 from splatmap.mapdata import load_queries
 
 
-def render_panels(records: list[dict], map_root: Path, submaps: TrainedSubmaps, out: Path,
-                  queries_file: Optional[Path] = None, count: int = 4) -> dict:  # fmt: skip
+def render_panels(
+    records: list[dict],
+    map_root: Path,
+    submaps: TrainedSubmaps,
+    out: Path,
+    queries_file: Path | None = None,
+    count: int = 4,
+) -> dict:
     """Render the panels of the first `count` queries (by name) with a relevant submap, per
     (variant, method) in `records`, from `submaps` (those `evaluate` used); returns
     `{variant: {method: [file names under out/panels]}}`."""
@@ -59,13 +64,21 @@ def render_panels(records: list[dict], map_root: Path, submaps: TrainedSubmaps, 
                 caption = "\n".join(textwrap.wrap("no estimate: " + why, 48)[:2])
             else:
                 caption = f"estimate: {c['t_err_m']:.2f} m, {c['r_err_deg']:.1f}° (rank {c['rank']})"
-            rows.append((f"{q.name} ({q.revisit or 'query'})", np.asarray(Image.open(q.image_path).convert("RGB")),
-                         f"ground truth in {name}", sm.render(gt_cv, K, w, h)[0], caption, estimate))  # fmt: skip
+            rows.append(
+                (
+                    f"{q.name} ({q.revisit or 'query'})",
+                    np.asarray(Image.open(q.image_path).convert("RGB")),
+                    f"ground truth in {name}",
+                    sm.render(gt_cv, K, w, h)[0],
+                    caption,
+                    estimate,
+                )
+            )
         if not rows:
             continue
         fig, axes = plt.subplots(len(rows), 3, figsize=(10, 2.6 * len(rows)), squeeze=False)
-        for ax_row, (q_title, q_img, gt_title, gt_img, est_title, est_img) in zip(axes, rows):
-            for ax, title, img in zip(ax_row, (q_title, gt_title, est_title), (q_img, gt_img, est_img)):
+        for ax_row, (q_title, q_img, gt_title, gt_img, est_title, est_img) in zip(axes, rows, strict=True):
+            for ax, title, img in zip(ax_row, (q_title, gt_title, est_title), (q_img, gt_img, est_img), strict=True):
                 ax.imshow(img if img is not None else np.zeros_like(q_img))
                 ax.set_title(title, fontsize=8)
                 ax.axis("off")

@@ -2,9 +2,10 @@
 keyframes and the Chamfer distance between the rendered geometry and the LiDAR cloud.
 
 Chamfer (metres): every keyframe's rendered expected depth (pixels with accumulation > 0.5) is
-back-projected into the submap frame (whatever frame the run trained in); the LiDAR cloud is restricted to points some keyframe sees
-(the same z-buffer test that colours the seeds). accuracy = mean distance rendered → LiDAR,
-completeness = mean distance LiDAR → rendered, chamfer = (accuracy + completeness) / 2.
+back-projected into the submap frame (whatever frame the run trained in); the LiDAR cloud is
+restricted to points some keyframe sees (the same z-buffer test that colours the seeds).
+accuracy = mean distance rendered → LiDAR, completeness = mean distance LiDAR → rendered,
+chamfer = (accuracy + completeness) / 2.
 """
 
 from __future__ import annotations
@@ -17,9 +18,8 @@ from nerfstudio.pipelines.base_pipeline import Pipeline
 from scipy.spatial import cKDTree
 
 from regsplatfacto.data.lidar_colours import colour_points
+from splatmap.camera import points_from_depth, w2c_cv_from_c2w_gl
 from splatmap.submap import load_submap, read_lidar
-from splatmap.camera import w2c_cv_from_c2w_gl
-from splatmap.camera import points_from_depth
 
 MAX_POINTS_PER_VIEW = 50_000
 

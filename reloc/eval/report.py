@@ -36,24 +36,47 @@ def summarise(records: list[dict], top_k: int, thresholds=DEFAULT_THRESHOLDS) ->
     for r in records:
         groups[(r["variant"], r["method"])].append(r)
     keys = {threshold_key(t, a): [t, a] for t, a in thresholds}
-    out = {"queries": 0, "hard_negatives": 0, "thresholds": keys, "top_k": top_k, "recall": {},
-           "recall_best_of_top_k": {}, "per_rank": {}, "failures": {}, "median_errors": {}, "ms_per_candidate": {}}  # fmt: skip
+    out = {
+        "queries": 0,
+        "hard_negatives": 0,
+        "thresholds": keys,
+        "top_k": top_k,
+        "recall": {},
+        "recall_best_of_top_k": {},
+        "per_rank": {},
+        "failures": {},
+        "median_errors": {},
+        "ms_per_candidate": {},
+    }
     for (variant, method), recs in sorted(groups.items()):
         pos = [r for r in recs if r["relevant_submaps"]]
         out["queries"] = max(out["queries"], len(pos))
         out["hard_negatives"] = max(out["hard_negatives"], len(recs) - len(pos))
         cands = [r["candidates"] for r in pos]
         picks = [select(c, "confidence") for c in cands]
-        put = lambda name, value: out[name].setdefault(variant, {}).__setitem__(method, value)  # noqa: E731
+
+        def put(name: str, value, variant=variant, method=method) -> None:
+            out[name].setdefault(variant, {})[method] = value
+
         put("recall", {k: recall(picks, t, a) for k, (t, a) in keys.items()})
         put("recall_best_of_top_k", {k: recall_best_of(cands, top_k, t, a) for k, (t, a) in keys.items()})
-        put("per_rank", {str(k): {name: recall([select(c, "rank", k) for c in cands], t, a)
-                                  for name, (t, a) in keys.items()} for k in range(1, top_k + 1)})  # fmt: skip
+        put(
+            "per_rank",
+            {
+                str(k): {name: recall([select(c, "rank", k) for c in cands], t, a) for name, (t, a) in keys.items()}
+                for k in range(1, top_k + 1)
+            },
+        )
         flat = [c for cs in cands for c in cs]
         put("failures", sum(not c["ok"] for c in flat) / max(1, len(flat)))
         errs = [(t, a) for t, a in picks if t is not None]
-        put("median_errors", {"t_m": statistics.median(e[0] for e in errs) if errs else None,
-                              "r_deg": statistics.median(e[1] for e in errs) if errs else None})  # fmt: skip
+        put(
+            "median_errors",
+            {
+                "t_m": statistics.median(e[0] for e in errs) if errs else None,
+                "r_deg": statistics.median(e[1] for e in errs) if errs else None,
+            },
+        )
         ms = [c["ms"] for c in flat if c["ms"] is not None]
         put("ms_per_candidate", statistics.median(ms) if ms else None)
     return out
@@ -61,14 +84,29 @@ def summarise(records: list[dict], top_k: int, thresholds=DEFAULT_THRESHOLDS) ->
 
 def write_csv(records: list[dict], path: Path) -> None:
     """One row per (variant, method, query, candidate)."""
-    cols = ["variant", "method", "query", "revisit", "rank", "submap", "relevant", "ok", "t_err_m", "r_err_deg",
-            "confidence", "ms", "failure"]  # fmt: skip
+    cols = [
+        "variant",
+        "method",
+        "query",
+        "revisit",
+        "rank",
+        "submap",
+        "relevant",
+        "ok",
+        "t_err_m",
+        "r_err_deg",
+        "confidence",
+        "ms",
+        "failure",
+    ]
     with open(path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=cols)
         w.writeheader()
         for r in records:
             for c in r["candidates"]:
-                w.writerow({**{k: r[k] for k in ("variant", "method", "query", "revisit")}, **{k: c[k] for k in cols[4:]}})
+                w.writerow(
+                    {**{k: r[k] for k in ("variant", "method", "query", "revisit")}, **{k: c[k] for k in cols[4:]}}
+                )
 
 
 def plot_per_rank(records: list[dict], top_k: int, path: Path) -> None:
@@ -83,13 +121,20 @@ def plot_per_rank(records: list[dict], top_k: int, path: Path) -> None:
     methods = sorted({r["method"] for r in records})
     fig, axes = plt.subplots(len(variants), 2, figsize=(11, 3.2 * len(variants)), squeeze=False)
     for row, variant in enumerate(variants):
-        for col, (key, label) in enumerate((("t_err_m", "translation error (m)"), ("r_err_deg", "rotation error (deg)"))):
+        for col, (key, label) in enumerate(
+            (("t_err_m", "translation error (m)"), ("r_err_deg", "rotation error (deg)"))
+        ):
             ax = axes[row, col]
             data, ticks = [], []
             for m in methods:
                 for k in range(1, top_k + 1):
-                    vals = [c[key] for r in records if r["variant"] == variant and r["method"] == m and r["relevant_submaps"]
-                            for c in r["candidates"] if c["rank"] == k and c["ok"]]  # fmt: skip
+                    vals = [
+                        c[key]
+                        for r in records
+                        if r["variant"] == variant and r["method"] == m and r["relevant_submaps"]
+                        for c in r["candidates"]
+                        if c["rank"] == k and c["ok"]
+                    ]
                     data.append(np.maximum(vals, 1e-3) if vals else [np.nan])
                     ticks.append(f"{m}\nrank {k}")
             ax.boxplot(data, showfliers=True)
@@ -106,37 +151,57 @@ def plot_per_rank(records: list[dict], top_k: int, path: Path) -> None:
 
 def write_markdown(summary: dict, path: Path) -> None:
     keys = list(summary["thresholds"])
-    lines = [f"# Relocalization: {summary['queries']} queries with a relevant submap "
-             f"({summary['hard_negatives']} without), top-{summary['top_k']} candidates", "",
-             "Recall of the candidate each method picks by its confidence (best of the top-K in brackets).", "",
-             "| variant | method | " + " | ".join(f"R@{k}" for k in keys) + " | median t (m) | median R (°) | failures | ms/candidate |",
-             "|---" * (6 + len(keys)) + "|"]  # fmt: skip
+    lines = [
+        f"# Relocalization: {summary['queries']} queries with a relevant submap "
+        f"({summary['hard_negatives']} without), top-{summary['top_k']} candidates",
+        "",
+        "Recall of the candidate each method picks by its confidence (best of the top-K in brackets).",
+        "",
+        "| variant | method | "
+        + " | ".join(f"R@{k}" for k in keys)
+        + " | median t (m) | median R (°) | failures | ms/candidate |",
+        "|---" * (6 + len(keys)) + "|",
+    ]
     for variant, methods in summary["recall"].items():
         for method, rec in methods.items():
             best = summary["recall_best_of_top_k"][variant][method]
             med = summary["median_errors"][variant][method]
-            fmt = lambda v, spec: "–" if v is None else format(v, spec)  # noqa: E731
-            lines.append(f"| {variant} | {method} | " + " | ".join(f"{rec[k]:.3f} ({best[k]:.3f})" for k in keys)
-                         + f" | {fmt(med['t_m'], '.2f')} | {fmt(med['r_deg'], '.1f')} | "
-                         f"{summary['failures'][variant][method]:.2f} | {fmt(summary['ms_per_candidate'][variant][method], '.1f')} |")  # fmt: skip
+            fmt = lambda v, spec: "–" if v is None else format(v, spec)
+            lines.append(
+                f"| {variant} | {method} | "
+                + " | ".join(f"{rec[k]:.3f} ({best[k]:.3f})" for k in keys)
+                + f" | {fmt(med['t_m'], '.2f')} | {fmt(med['r_deg'], '.1f')} | "
+                f"{summary['failures'][variant][method]:.2f} | "
+                f"{fmt(summary['ms_per_candidate'][variant][method], '.1f')} |"
+            )
     lines += ["", "![pose errors per rank](pose_errors_per_rank.png)", ""]
     if summary.get("table_i"):
-        lines += ["## Table I: reconstruction quality (mean over submaps)", "",
-                  "| variant | submaps | Chamfer (m) ↓ | PSNR ↑ | SSIM ↑ | LPIPS ↓ | Gaussians |", "|---" * 7 + "|"]  # fmt: skip
+        lines += [
+            "## Table I: reconstruction quality (mean over submaps)",
+            "",
+            "| variant | submaps | Chamfer (m) ↓ | PSNR ↑ | SSIM ↑ | LPIPS ↓ | Gaussians |",
+            "|---" * 7 + "|",
+        ]
         for r in summary["table_i"]:
             lpips = "n/a" if r["lpips"] is None else f"{r['lpips']:.3f}"
-            lines.append(f"| {r['label']} | {r['submaps']} | {r['chamfer']:.3f} | {r['psnr']:.2f} | {r['ssim']:.3f} | "
-                         f"{lpips} | {r['gaussians']:,.0f} |")  # fmt: skip
+            lines.append(
+                f"| {r['label']} | {r['submaps']} | {r['chamfer']:.3f} | {r['psnr']:.2f} | {r['ssim']:.3f} | "
+                f"{lpips} | {r['gaussians']:,.0f} |"
+            )
         lines += ["", "![Table I](table_i.png)", "", "![PSNR vs Chamfer](psnr_vs_chamfer.png)", ""]
     for variant, methods in summary.get("panels", {}).items():
         for method, files in methods.items():
-            lines += [f"## Qualitative: {variant}, {method} (query | render at ground truth | render at the estimate)", ""]
+            lines += [
+                f"## Qualitative: {variant}, {method} (query | render at ground truth | render at the estimate)",
+                "",
+            ]
             lines += [f"![{f}](panels/{f})" for f in files] + [""]
     path.write_text("\n".join(lines))
 
 
-def write_outputs(records: list[dict], out: Path, top_k: int, recon: dict | None = None,
-                  panels: dict | None = None) -> dict:
+def write_outputs(
+    records: list[dict], out: Path, top_k: int, recon: dict | None = None, panels: dict | None = None
+) -> dict:
     """Every output file; `recon`: reloc-recon's JSON (adds Table I and PSNR vs Chamfer);
     `panels`: `{variant: {method: [file names under out/panels]}}` from `render_panels`."""
     summary = summarise(records, top_k)

@@ -31,9 +31,15 @@ def table_i_rows(results: dict) -> list[dict]:
     for m in order:
         rs = by_method[m]
         lpips = [r["lpips"] for r in rs if r.get("lpips") is not None]
-        rows.append({"method": m, "label": TABLE_I_ROWS.get(m, m), "submaps": len(rs),
-                     **{k: float(np.mean([r[k] for r in rs])) for k in ("chamfer", "psnr", "ssim", "gaussians")},
-                     "lpips": float(np.mean(lpips)) if lpips else None})  # fmt: skip
+        rows.append(
+            {
+                "method": m,
+                "label": TABLE_I_ROWS.get(m, m),
+                "submaps": len(rs),
+                **{k: float(np.mean([r[k] for r in rs])) for k in ("chamfer", "psnr", "ssim", "gaussians")},
+                "lpips": float(np.mean(lpips)) if lpips else None,
+            }
+        )
     return rows
 
 
@@ -47,11 +53,13 @@ def plot_table_i(rows: list[dict], path: Path) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(11, 0.5 * len(rows) + 1.8))
     y = np.arange(len(rows))
     for ax, key, label in ((axes[0], "chamfer", "Chamfer to LiDAR (m) ↓"), (axes[1], "psnr", "PSNR (dB) ↑")):
-        ax.barh(y, [r[key] for r in rows], color=["tab:red" if r["method"] == "regsplatfacto" else "tab:blue" for r in rows])
+        ax.barh(
+            y, [r[key] for r in rows], color=["tab:red" if r["method"] == "regsplatfacto" else "tab:blue" for r in rows]
+        )
         ax.set_yticks(y, [r["label"] for r in rows] if ax is axes[0] else [""] * len(rows), fontsize=8)
         ax.invert_yaxis()
         ax.set_xlabel(label)
-        for yi, r in zip(y, rows):
+        for yi, r in zip(y, rows, strict=True):
             ax.text(r[key], yi, f" {r[key]:.3f}" if key == "chamfer" else f" {r[key]:.2f}", va="center", fontsize=7)
     fig.suptitle("Table I: reconstruction quality, mean over submaps", fontsize=10)
     fig.tight_layout()
@@ -70,7 +78,7 @@ def plot_psnr_vs_chamfer(results: dict, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(6.5, 4.5))
     for row in table_i_rows(results):
         pts = [(r["chamfer"], r["psnr"]) for r in results.values() if r["method"] == row["method"]]
-        ax.scatter(*zip(*pts), label=row["label"], s=22)
+        ax.scatter(*zip(*pts, strict=True), label=row["label"], s=22)
     ax.set_xscale("log")
     ax.set_xlabel("Chamfer to LiDAR (m, log) ↓")
     ax.set_ylabel("PSNR on held-out keyframes (dB) ↑")

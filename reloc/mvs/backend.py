@@ -4,7 +4,7 @@ source views in, a metric z-depth map and its validity mask out, at the referenc
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional, Protocol
+from typing import Protocol
 
 import numpy as np
 
@@ -25,9 +25,9 @@ class SceneBounds:
 
     near: float  # z-depth range, metres
     far: float
-    ground_normal_cv: Optional[np.ndarray] = None  # [3] unit normal of the ground plane fitted to the in-view
+    ground_normal_cv: np.ndarray | None = None  # [3] unit normal of the ground plane fitted to the in-view
     # LiDAR, reference camera frame (OpenCV), pointing from the camera down into the ground
-    ground_offsets: Optional[tuple[float, float]] = None  # camera-to-plane distances along that normal, metres
+    ground_offsets: tuple[float, float] | None = None  # camera-to-plane distances along that normal, metres
 
 
 @dataclass(frozen=True)
@@ -39,7 +39,7 @@ class DepthPrediction:
 class MVSBackend(Protocol):
     name: str
 
-    def predict(self, ref: View, sources: list[View], bounds: Optional[SceneBounds]) -> DepthPrediction:
+    def predict(self, ref: View, sources: list[View], bounds: SceneBounds | None) -> DepthPrediction:
         """Depth of `ref` from `sources` (best first). `bounds` from the submap's LiDAR, when it has
         one; backends that find their own depth range may ignore it."""
         ...

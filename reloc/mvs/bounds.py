@@ -5,12 +5,20 @@ from __future__ import annotations
 
 import numpy as np
 
-from splatmap.camera import project_points
 from reloc.mvs.backend import SceneBounds
+from splatmap.camera import project_points
 
 
-def bounds_from_lidar(lidar: np.ndarray, c2w_cv: np.ndarray, K: np.ndarray, width: int, height: int,
-                      min_points: int = 50, margin: float = 1.25, near_margin: float = 2.0) -> SceneBounds | None:
+def bounds_from_lidar(
+    lidar: np.ndarray,
+    c2w_cv: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    min_points: int = 50,
+    margin: float = 1.25,
+    near_margin: float = 2.0,
+) -> SceneBounds | None:
     """`SceneBounds` of a camera (camera-to-submap, OpenCV axes) from LiDAR points `[N, 3]` (submap
     frame) in its view; None when fewer than `min_points` are in view.
 

@@ -33,7 +33,9 @@ def _lift(depth: torch.Tensor, K: torch.Tensor, c2w_cv: torch.Tensor) -> torch.T
     return points_from_depth(depth[..., None], K) @ c2w_cv[:3, :3].T + c2w_cv[:3, 3]
 
 
-def _project(points: torch.Tensor, K: torch.Tensor, c2w_cv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _project(
+    points: torch.Tensor, K: torch.Tensor, c2w_cv: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Pixel coordinates (u, v) and z-depth of submap-frame points `[..., 3]` in a camera."""
     cam = (points - c2w_cv[:3, 3]) @ c2w_cv[:3, :3]
     z = cam[..., 2]
@@ -41,8 +43,14 @@ def _project(points: torch.Tensor, K: torch.Tensor, c2w_cv: torch.Tensor) -> tup
     return K[0, 0] * cam[..., 0] / zs + K[0, 2], K[1, 1] * cam[..., 1] / zs + K[1, 2], z
 
 
-def agreeing_views(ref: int, neighbours: list[int], depths: list[np.ndarray], Ks: list[np.ndarray],
-                   c2w_cv: list[np.ndarray], config: ConsistencyConfig = ConsistencyConfig()) -> np.ndarray:
+def agreeing_views(
+    ref: int,
+    neighbours: list[int],
+    depths: list[np.ndarray],
+    Ks: list[np.ndarray],
+    c2w_cv: list[np.ndarray],
+    config: ConsistencyConfig = ConsistencyConfig(),
+) -> np.ndarray:
     """How many of `neighbours` agree with each pixel of view `ref`: `[H, W]` int (0 where the
     reference has no depth). depths: z-depth maps `[H_i, W_i]`, 0 = invalid; Ks `[3, 3]`;
     c2w_cv `[4, 4]` camera-to-submap, OpenCV axes."""
@@ -51,8 +59,9 @@ def agreeing_views(ref: int, neighbours: list[int], depths: list[np.ndarray], Ks
     h, w = d_ref.shape
     valid = d_ref > 0
     X = _lift(d_ref, K_ref, T_ref)
-    v0, u0 = torch.meshgrid(torch.arange(h, dtype=torch.float64) + 0.5, torch.arange(w, dtype=torch.float64) + 0.5,
-                            indexing="ij")  # fmt: skip
+    v0, u0 = torch.meshgrid(
+        torch.arange(h, dtype=torch.float64) + 0.5, torch.arange(w, dtype=torch.float64) + 0.5, indexing="ij"
+    )
     count = torch.zeros(h, w, dtype=torch.int64)
     for j in neighbours:
         d_j, K_j, T_j = t(depths[j]), t(Ks[j]), t(c2w_cv[j])
@@ -72,8 +81,17 @@ def agreeing_views(ref: int, neighbours: list[int], depths: list[np.ndarray], Ks
     return count.numpy()
 
 
-def filter_depths(depths: list[np.ndarray], Ks: list[np.ndarray], c2w_cv: list[np.ndarray], sources: list[list[int]],
-                  config: ConsistencyConfig = ConsistencyConfig()) -> list[np.ndarray]:
+def filter_depths(
+    depths: list[np.ndarray],
+    Ks: list[np.ndarray],
+    c2w_cv: list[np.ndarray],
+    sources: list[list[int]],
+    config: ConsistencyConfig = ConsistencyConfig(),
+) -> list[np.ndarray]:
     """Each depth map with the pixels that fewer than `min_views` of its sources agree with set to 0."""
-    return [np.where(agreeing_views(i, sources[i], depths, Ks, c2w_cv, config) >= config.min_views, depths[i], 0.0)
-            .astype(np.float32) for i in range(len(depths))]  # fmt: skip
+    return [
+        np.where(agreeing_views(i, sources[i], depths, Ks, c2w_cv, config) >= config.min_views, depths[i], 0.0).astype(
+            np.float32
+        )
+        for i in range(len(depths))
+    ]

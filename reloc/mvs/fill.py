@@ -89,8 +89,11 @@ def _fill_pass(depth: np.ndarray, r: int, config: FillConfig) -> np.ndarray:
     integral = _integral(fields)
     n, su, sv, suu, suv, svv, sq, suq, svq, sqq = _box_sums(integral, x0, x1, y0, y1).T
     count = integral[..., :1]  # the valid-pixel channel
-    quads = [_box_sums(count, a0, a1, b0, b1)[:, 0] for (a0, a1) in ((x0, holes_x + 1), (holes_x, x1))
-             for (b0, b1) in ((y0, holes_y + 1), (holes_y, y1))]  # fmt: skip
+    quads = [
+        _box_sums(count, a0, a1, b0, b1)[:, 0]
+        for (a0, a1) in ((x0, holes_x + 1), (holes_x, x1))
+        for (b0, b1) in ((y0, holes_y + 1), (holes_y, y1))
+    ]
     full = (2 * r + 1) ** 2
     supported = sum((c >= config.min_quadrant_support * (r + 1) ** 2).astype(int) for c in quads)
     ok = (n >= config.min_support * full) & (supported >= config.min_quadrants)

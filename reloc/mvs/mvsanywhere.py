@@ -73,8 +73,8 @@ import torch
 import torch.nn.functional as F
 import torch.utils.model_zoo
 
-from splatmap.camera import invert_rigid
 from reloc.mvs.backend import DepthPrediction, SceneBounds, View, scale_intrinsics
+from splatmap.camera import invert_rigid
 
 ENV_CHECKPOINT = "RELOC_MVSA_CHECKPOINT"
 ENV_CONFIG = "RELOC_MVSA_CONFIG"
@@ -103,7 +103,8 @@ _HUB_LOAD = torch.hub.load  # the real one, captured before any patching
 
 
 class MVSAnywhereUnavailable(RuntimeError):
-    """MVSAnywhere cannot run here: the package, its pinned dependencies, a checkpoint or local DINOv2 code is missing."""
+    """MVSAnywhere cannot run here: the package, its pinned dependencies, a checkpoint or local DINOv2
+    code is missing."""
 
 
 class MVSAnywhereCheckpointNotFound(MVSAnywhereUnavailable):
@@ -257,7 +258,8 @@ def prediction_from_outputs(
 
 
 def resolve_checkpoint(checkpoint: Path | None) -> Path:
-    """The checkpoint: the argument, else `$RELOC_MVSA_CHECKPOINT`. Raises `MVSAnywhereCheckpointNotFound`, listing both.
+    """The checkpoint: the argument, else `$RELOC_MVSA_CHECKPOINT`. Raises
+    `MVSAnywhereCheckpointNotFound`, listing both.
 
     An explicit argument that is not a file is an error, not a cue to look elsewhere.
     """

@@ -14,15 +14,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Optional
 
 import numpy as np
 from PIL import Image
 
-from splatmap.submap import Keyframe, load_submap, read_lidar
-from splatmap.camera import c2w_cv_from_gl
 from reloc.eval.depth import DepthErrors
 from reloc.mvs.backend import MVSBackend, View
 from reloc.mvs.bounds import bounds_from_lidar
@@ -30,14 +28,16 @@ from reloc.mvs.consistency import ConsistencyConfig, filter_depths
 from reloc.mvs.fill import FillConfig, fill_holes
 from reloc.mvs.priors import normals_of, write_priors
 from reloc.mvs.views import ViewSelectionConfig, select_sources
+from splatmap.camera import c2w_cv_from_gl
+from splatmap.submap import Keyframe, load_submap, read_lidar
 
 
 @dataclass(frozen=True)
 class MVSPipelineConfig:
     views: ViewSelectionConfig = field(default_factory=ViewSelectionConfig)
-    consistency: Optional[ConsistencyConfig] = field(default_factory=ConsistencyConfig)
+    consistency: ConsistencyConfig | None = field(default_factory=ConsistencyConfig)
     """None: keep the backend's depth unfiltered."""
-    fill: Optional[FillConfig] = field(default_factory=FillConfig)
+    fill: FillConfig | None = field(default_factory=FillConfig)
     """Hole filling by local planes after the filter (`reloc.mvs.fill`); None: no filling."""
     overwrite: bool = False
     """Recompute raw depths already cached for this backend."""
@@ -49,8 +49,12 @@ def _view(kf: Keyframe) -> View:
     return View(kf.name, rgb, kf.intrinsics.K(), c2w_cv_from_gl(kf.c2w_gl))
 
 
-def run_submap(root: Path, backend: MVSBackend, config: MVSPipelineConfig = MVSPipelineConfig(),
-               on_frame: Callable[[str], None] = lambda name: None) -> dict:
+def run_submap(
+    root: Path,
+    backend: MVSBackend,
+    config: MVSPipelineConfig = MVSPipelineConfig(),
+    on_frame: Callable[[str], None] = lambda name: None,
+) -> dict:
     """Write MVS priors for every keyframe of the submap at `root`; returns the `mvs.json` summary.
     `on_frame(name)` is called after each keyframe's raw depth (progress bars)."""
     root = Path(root)
@@ -87,13 +91,16 @@ def run_submap(root: Path, backend: MVSBackend, config: MVSPipelineConfig = MVSP
     final = filter_depths(raw, Ks, list(c2w), sources, config.consistency) if config.consistency else raw
     if config.fill is not None:
         final = [fill_holes(d, config.fill) for d in final]
-    priors = {kf.name: (d, normals_of(d, K)) for kf, d, K in zip(kfs, final, Ks)}
+    priors = {kf.name: (d, normals_of(d, K)) for kf, d, K in zip(kfs, final, Ks, strict=True)}
     write_priors(root, priors)
 
     frames, errors, raw_errors = {}, DepthErrors(), DepthErrors()
     for i, kf in enumerate(kfs):
-        entry = {"sources": [kfs[j].name for j in sources[i]], "raw_valid": float((raw[i] > 0).mean()),
-                 "valid": float((final[i] > 0).mean())}  # fmt: skip
+        entry = {
+            "sources": [kfs[j].name for j in sources[i]],
+            "raw_valid": float((raw[i] > 0).mean()),
+            "valid": float((final[i] > 0).mean()),
+        }
         if kf.name in seconds:
             entry["seconds"] = seconds[kf.name]
         if kf.gt_depth_path is not None:
@@ -103,19 +110,29 @@ def run_submap(root: Path, backend: MVSBackend, config: MVSPipelineConfig = MVSP
             entry["accuracy"] = e.summary()
         frames[kf.name] = entry
     summary = {
-        "submap": root.name, "backend": backend.name, "keyframes": len(kfs), "computed": computed,
+        "submap": root.name,
+        "backend": backend.name,
+        "keyframes": len(kfs),
+        "computed": computed,
         "skipped": len(kfs) - computed,
         "seconds_per_frame": float(np.mean(list(seconds.values()))) if seconds else None,
         "valid": float(np.mean([f["valid"] for f in frames.values()])),
-        "settings": {"views": dataclasses.asdict(config.views),
-                     "consistency": dataclasses.asdict(config.consistency) if config.consistency else None,
-                     "fill": dataclasses.asdict(config.fill) if config.fill else None,
-                     "backend": dataclasses.asdict(backend.config) if dataclasses.is_dataclass(getattr(backend, "config", None)) else None},
-    }  # fmt: skip
+        "settings": {
+            "views": dataclasses.asdict(config.views),
+            "consistency": dataclasses.asdict(config.consistency) if config.consistency else None,
+            "fill": dataclasses.asdict(config.fill) if config.fill else None,
+            "backend": dataclasses.asdict(backend.config)
+            if dataclasses.is_dataclass(getattr(backend, "config", None))
+            else None,
+        },
+    }
     if errors.gt_pixels:
         summary["accuracy"] = errors.summary()
         summary["accuracy_unfiltered"] = raw_errors.summary()
-        summary["accuracy_sums"] = {"filtered": dataclasses.asdict(errors), "unfiltered": dataclasses.asdict(raw_errors)}
+        summary["accuracy_sums"] = {
+            "filtered": dataclasses.asdict(errors),
+            "unfiltered": dataclasses.asdict(raw_errors),
+        }
     summary["frames"] = frames
     (root / "mvs" / "mvs.json").write_text(json.dumps(summary, indent=1) + "\n")
     return summary

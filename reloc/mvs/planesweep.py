@@ -22,15 +22,14 @@ The multi-view geometric-consistency filter runs afterwards over a whole submap
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
 
 import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from splatmap.camera import points_from_depth
 from reloc.mvs.backend import DepthPrediction, SceneBounds, View, scale_intrinsics
+from splatmap.camera import points_from_depth
 
 
 @dataclass(frozen=True)
@@ -115,13 +114,18 @@ class PlaneSweepBackend:
 
     def __init__(self, config: PlaneSweepConfig = PlaneSweepConfig()):
         self.config = config
-        self.device = torch.device("cuda" if config.device == "auto" and torch.cuda.is_available() else
-                                   ("cpu" if config.device == "auto" else config.device))  # fmt: skip
+        self.device = torch.device(
+            "cuda"
+            if config.device == "auto" and torch.cuda.is_available()
+            else ("cpu" if config.device == "auto" else config.device)
+        )
 
-    def predict(self, ref: View, sources: list[View], bounds: Optional[SceneBounds]) -> DepthPrediction:
+    def predict(self, ref: View, sources: list[View], bounds: SceneBounds | None) -> DepthPrediction:
         if bounds is None:
-            raise ValueError(f"{ref.name}: the plane sweep needs scene bounds (a depth range); reloc-mvs takes them "
-                             "from the submap's LiDAR cloud, which has too few points in this view")  # fmt: skip
+            raise ValueError(
+                f"{ref.name}: the plane sweep needs scene bounds (a depth range); reloc-mvs takes them "
+                "from the submap's LiDAR cloud, which has too few points in this view"
+            )
         if not 0 < bounds.near < bounds.far:
             raise ValueError(f"{ref.name}: invalid depth range ({bounds.near}, {bounds.far})")
         if not sources:
@@ -152,8 +156,9 @@ class PlaneSweepBackend:
         best = None
         for along, q0, q1 in families:
             q = torch.linspace(q0, q1, cfg.num_planes, device=dev)
-            cost = self._cost_volume(grey_ref, rays, ref.c2w_cv, along, q, bounds, src_imgs, src_K,
-                                     [v.c2w_cv for v in sources])  # fmt: skip
+            cost = self._cost_volume(
+                grey_ref, rays, ref.c2w_cv, along, q, bounds, src_imgs, src_K, [v.c2w_cv for v in sources]
+            )
             agg = sgm_aggregate(torch.nan_to_num(cost, nan=2.0), cfg.sgm_p1, cfg.sgm_p2)
             idx = agg.argmin(0)  # [h, w]
             inner = idx.clamp(1, cfg.num_planes - 2)
@@ -173,7 +178,7 @@ class PlaneSweepBackend:
                 best = [score, depth, match, ok]
             else:
                 better = score < best[0]
-                best = [torch.where(better, new, old) for new, old in zip((score, depth, match, ok), best)]
+                best = [torch.where(better, new, old) for new, old in zip((score, depth, match, ok), best, strict=True)]
         _, depth, match, ok = best
         std = (_box(grey_ref**2, cfg.window) - _box(grey_ref, cfg.window) ** 2).clamp_min(0).sqrt()[0, 0]
         valid = ok & (match < cfg.max_cost) & (std > cfg.min_std)
@@ -204,7 +209,7 @@ class PlaneSweepBackend:
         var_r = (_box(grey_ref**2, cfg.window) - mu_r**2).clamp_min(cfg.min_std**2)
         # x_src(d) = d * A + b in homogeneous source pixels, A = K_s R_sr rays, b = K_s t_sr
         A, b = [], []
-        for K_s, T in zip(src_K, src_c2w):
+        for K_s, T in zip(src_K, src_c2w, strict=True):
             T_sr = np.linalg.inv(T) @ c2w_ref  # ref camera → source camera
             Ks = torch.from_numpy(K_s).to(dev)
             A.append((Ks @ torch.from_numpy(T_sr[:3, :3]).to(dev) @ rays).float())
@@ -215,7 +220,7 @@ class PlaneSweepBackend:
             depth = 1.0 / (q[start : start + cfg.chunk, None] * along[None]).clamp_min(1e-9)  # [C, P]
             in_range = ((depth >= bounds.near) & (depth <= bounds.far)).reshape(-1, 1, h, w)
             costs = []
-            for img, A_s, b_s in zip(src_imgs, A, b):
+            for img, A_s, b_s in zip(src_imgs, A, b, strict=True):
                 hs, ws = img.shape[-2:]
                 x = depth[:, None] * A_s[None] + b_s[None, :, None]  # [C, 3, P]
                 z = x[:, 2].clamp_min(1e-6)

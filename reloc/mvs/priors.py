@@ -12,8 +12,8 @@ import numpy as np
 import torch
 from PIL import Image
 
-from splatmap.submap import TRANSFORMS, Keyframe, load_submap
 from splatmap.camera import normals_from_depth
+from splatmap.submap import TRANSFORMS, Keyframe, load_submap
 
 
 def normals_of(depth: np.ndarray, K: np.ndarray, max_jump: float = 0.05) -> np.ndarray:

@@ -35,8 +35,9 @@ class ViewSelectionConfig:
     """Largest angle between the optical axes of reference and source."""
 
 
-def select_sources(c2w_cv: np.ndarray, config: ViewSelectionConfig = ViewSelectionConfig(),
-                   names: list[str] | None = None) -> list[list[int]]:
+def select_sources(
+    c2w_cv: np.ndarray, config: ViewSelectionConfig = ViewSelectionConfig(), names: list[str] | None = None
+) -> list[list[int]]:
     """Source views for every reference view.
 
     c2w_cv: `[N, 4, 4]` camera-to-submap poses, OpenCV camera axes (x right, y down, z forward).
@@ -63,6 +64,6 @@ def select_sources(c2w_cv: np.ndarray, config: ViewSelectionConfig = ViewSelecti
                 f"{name}: {len(order)} usable source view(s), {config.min_sources} needed (baseline "
                 f"{config.min_baseline}-{config.max_baseline} m, axes within {config.max_angle_deg} deg; "
                 f"{len(c2w_cv)} keyframes in the submap)"
-            )  # fmt: skip
+            )
         sources.append(order)
     return sources

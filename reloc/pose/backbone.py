@@ -14,7 +14,7 @@ whole image is used: an aspect-preserving resize to `short_side`, rounded to who
 from __future__ import annotations
 
 from pathlib import Path
-from typing import NamedTuple, Optional, Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 import torch
@@ -74,7 +74,7 @@ class EffNetLite0Patches(nn.Module):
     dim = 112 + 320
     stride = 16
 
-    def __init__(self, short_side: int, weights: Optional[Path] = None, device: str = "cpu"):
+    def __init__(self, short_side: int, weights: Path | None = None, device: str = "cpu"):
         super().__init__()
         from efficientnet_lite_pytorch import EfficientNet
 
@@ -97,7 +97,9 @@ class EffNetLite0Patches(nn.Module):
         deep = F.interpolate(x, size=mid.shape[-2:], mode="bilinear", align_corners=False)
         f = torch.cat([mid, deep], dim=1)  # [B, 432, h, w]
         B, C, h, w = f.shape
-        return PatchFeatures(f.flatten(2).transpose(1, 2), _patch_pixels(h, w, self.stride, sx, sy, self.device), (h, w))
+        return PatchFeatures(
+            f.flatten(2).transpose(1, 2), _patch_pixels(h, w, self.stride, sx, sy, self.device), (h, w)
+        )
 
 
 class DinoV2Patches(nn.Module):
@@ -105,7 +107,7 @@ class DinoV2Patches(nn.Module):
     dim = 384
     stride = 14
 
-    def __init__(self, short_side: int, weights: Optional[Path] = None, device: str = "cpu"):
+    def __init__(self, short_side: int, weights: Path | None = None, device: str = "cpu"):
         super().__init__()
         self.weights = find_weights(DINOV2_FILE, "The 6DGS DINOv2 ViT-S/14 backbone", weights, DINOV2_ENV, DINOV2_HINT)
         self.vit = DinoViT(ViTConfig(embed_dim=384, depth=12, num_heads=6))
@@ -119,13 +121,15 @@ class DinoV2Patches(nn.Module):
         x, sx, sy = _resized(images, self.short_side, self.stride, IMAGENET_MEAN, IMAGENET_STD, self.device)
         f, _ = self.vit(x)  # [B, 384, h, w], after the final LayerNorm (DINOv2's x_norm_patchtokens)
         B, C, h, w = f.shape
-        return PatchFeatures(f.flatten(2).transpose(1, 2), _patch_pixels(h, w, self.stride, sx, sy, self.device), (h, w))
+        return PatchFeatures(
+            f.flatten(2).transpose(1, 2), _patch_pixels(h, w, self.stride, sx, sy, self.device), (h, w)
+        )
 
 
 BACKBONES = {"effnet_lite0": EffNetLite0Patches, "dinov2_vits14": DinoV2Patches}
 
 
-def make_backbone(name: str, short_side: int, weights: Optional[Path] = None, device: str = "cpu") -> Backbone:
+def make_backbone(name: str, short_side: int, weights: Path | None = None, device: str = "cpu") -> Backbone:
     """A backbone by name (`BACKBONES`); raises MissingWeightsError when its weights are absent."""
     if name not in BACKBONES:
         raise ValueError(f"unknown backbone {name!r}; choose one of {sorted(BACKBONES)}")

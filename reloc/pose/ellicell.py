@@ -33,16 +33,15 @@ area from quadrature rather than Knud Thomsen's approximation.
 from __future__ import annotations
 
 import math
-from typing import Literal, NamedTuple, Optional, Union
+from typing import Literal, NamedTuple
 
 import torch
 from torch import Tensor
 
-from splatmap.camera import w2c_cv_from_c2w_cv
-from splatmap.camera import project
 from regsplatfacto.raster.projection import quat_to_rotmat
+from splatmap.camera import project, w2c_cv_from_c2w_cv
 
-PolarAxis = Union[Literal["shortest", "longest"], int]
+PolarAxis = Literal["shortest", "longest"] | int
 
 
 def ring_counts(cells: int) -> list[int]:
@@ -294,7 +293,7 @@ def frustum_view_counts(
     C = c2w_cv.shape[0]
     Ks = Ks.expand(C, 3, 3) if Ks.ndim == 2 else Ks
     counts = torch.zeros(means.shape[0], dtype=torch.long, device=means.device)
-    for c2w, K in zip(c2w_cv.to(means.dtype), Ks.to(means.dtype)):
+    for c2w, K in zip(c2w_cv.to(means.dtype), Ks.to(means.dtype), strict=True):
         inside, _, _, z = project(means, w2c_cv_from_c2w_cv(c2w), K, width, height, near)
         counts += inside & (z < far)
     return counts
@@ -303,16 +302,16 @@ def frustum_view_counts(
 def select_casting_gaussians(
     opacities: Tensor,
     scales: Tensor,
-    view_counts: Optional[Tensor] = None,
+    view_counts: Tensor | None = None,
     *,
-    means: Optional[Tensor] = None,
-    quats: Optional[Tensor] = None,
+    means: Tensor | None = None,
+    quats: Tensor | None = None,
     min_opacity: float = 0.3,
     min_views: int = 2,
     max_aspect: float = 10.0,
-    voxel_size: Optional[float] = None,
-    max_count: Optional[int] = None,
-    generator: Optional[torch.Generator] = None,
+    voxel_size: float | None = None,
+    max_count: int | None = None,
+    generator: torch.Generator | None = None,
 ) -> Tensor:
     """Indices of the Gaussians that cast Ellicell rays.
 

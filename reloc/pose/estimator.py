@@ -8,9 +8,10 @@ axes: x right, y down, z forward); `K` has pixel centres at +0.5.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Hashable, Optional, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -27,7 +28,7 @@ class PoseResult:
     `inliers`, `correspondences` (PnP), `rounds` (render-and-compare: one dict per round, what a
     `reloc-eval` record keeps as `refine`)."""
 
-    c2w_cv: Optional[np.ndarray]
+    c2w_cv: np.ndarray | None
     confidence: float = 0.0
     verified: bool = False
     failure: str = ""
@@ -36,8 +37,10 @@ class PoseResult:
 
     def __post_init__(self):
         if (self.c2w_cv is None) != bool(self.failure):
-            raise ValueError(f"a PoseResult has a pose or a failure reason, not both nor neither "
-                             f"(pose: {self.c2w_cv is not None}, failure: {self.failure!r})")
+            raise ValueError(
+                f"a PoseResult has a pose or a failure reason, not both nor neither "
+                f"(pose: {self.c2w_cv is not None}, failure: {self.failure!r})"
+            )
 
     @property
     def ok(self) -> bool:
@@ -103,13 +106,13 @@ class PoseEstimator(Protocol):
 
     config_fields: frozenset[str]
     """The evaluation settings (`reloc.pose.estimators.EstimatorSettings` fields) the method reads."""
-    prior_method: Optional[str]
+    prior_method: str | None
     """The registered method whose result for the same (query, candidate) `estimate` takes as
     `prior` instead of making it (a refined method's base); None: it takes none."""
 
     def prepare(self, submap: TrainedSubmap) -> Any:
         """The method's state for `submap` (a module, references), built once (`prepared`)."""
 
-    def estimate(self, query: QueryImage, candidate: Candidate, prior: Optional[PoseResult] = None) -> PoseResult:
+    def estimate(self, query: QueryImage, candidate: Candidate, prior: PoseResult | None = None) -> PoseResult:
         """The query's pose in `candidate.submap`. A method that finds none returns a failed result;
         missing inputs (an untrained module) raise."""

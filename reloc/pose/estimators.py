@@ -8,8 +8,9 @@ one line in `ESTIMATORS`.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import replace
-from typing import Callable, Optional, Protocol
+from typing import Protocol
 
 import torch
 
@@ -41,7 +42,7 @@ class EstimatorContext:
 
     def __init__(self, settings: EstimatorSettings):
         self.settings = settings
-        self._matcher: Optional[Matcher] = None
+        self._matcher: Matcher | None = None
 
     def matcher(self) -> Matcher:
         if self._matcher is None:
@@ -75,14 +76,23 @@ class SixDGSEstimator:
         elif s.train_missing:
             scene = GaussianScene.from_model(submap.pipeline.model)
             backbone = make_backbone(s.sixdgs.backbone, s.sixdgs.short_side, device=s.device)
-            model = train_sixdgs(scene, views_from_submap(submap.entry.path), backbone, path, s.sixdgs, s.sixdgs_train,
-                                 s.device, source={"run_config": str(submap.run), "checkpoint_step": submap.step})
+            model = train_sixdgs(
+                scene,
+                views_from_submap(submap.entry.path),
+                backbone,
+                path,
+                s.sixdgs,
+                s.sixdgs_train,
+                s.device,
+                source={"run_config": str(submap.run), "checkpoint_step": submap.step},
+            )
         else:
-            raise FileNotFoundError(f"{path}: no 6DGS module for {submap.run}; run `reloc-6dgs --run {submap.run}` "
-                                    "or pass --train-missing")
+            raise FileNotFoundError(
+                f"{path}: no 6DGS module for {submap.run}; run `reloc-6dgs --run {submap.run}` or pass --train-missing"
+            )
         return model, make_backbone(model.cfg.backbone, model.cfg.short_side, device=s.device)
 
-    def estimate(self, query: QueryImage, candidate: Candidate, prior: Optional[PoseResult] = None) -> PoseResult:
+    def estimate(self, query: QueryImage, candidate: Candidate, prior: PoseResult | None = None) -> PoseResult:
         model, backbone = self.prepare(candidate.submap)
         t0 = time.perf_counter()
         patches = backbone(query.image[None])
@@ -106,7 +116,7 @@ class PnPEstimator:
         """The submap's keyframe references by frame name (the submap keeps them)."""
         return submap.reference
 
-    def estimate(self, query: QueryImage, candidate: Candidate, prior: Optional[PoseResult] = None) -> PoseResult:
+    def estimate(self, query: QueryImage, candidate: Candidate, prior: PoseResult | None = None) -> PoseResult:
         reference = self.prepare(candidate.submap)
         t0 = time.perf_counter()
         frames = candidate.top_frames[: self.ctx.settings.pnp_references] or (candidate.best_frame,)
@@ -130,18 +140,22 @@ class Refined:
     def prepare(self, submap: TrainedSubmap):
         return self.base.prepare(submap)
 
-    def estimate(self, query: QueryImage, candidate: Candidate, prior: Optional[PoseResult] = None) -> PoseResult:
+    def estimate(self, query: QueryImage, candidate: Candidate, prior: PoseResult | None = None) -> PoseResult:
         """`prior`: the base's result for this (query, candidate), refined instead of estimating again."""
         coarse = prior if prior is not None else self.base.estimate(query, candidate)
         if not coarse.ok:
             return coarse
         t0 = time.perf_counter()
         s = self.ctx.settings
-        fine = refine_pose(query.image, query.K, coarse.c2w_cv, candidate.submap.render, self.ctx.matcher(), s.refine,
-                           s.pnp)
-        return replace(fine, confidence=fine.confidence if fine.verified else coarse.confidence,
-                       timings={**coarse.timings, "refine": _ms(t0, time.perf_counter())},
-                       diagnostics={**fine.diagnostics, "base": coarse.diagnostics})
+        fine = refine_pose(
+            query.image, query.K, coarse.c2w_cv, candidate.submap.render, self.ctx.matcher(), s.refine, s.pnp
+        )
+        return replace(
+            fine,
+            confidence=fine.confidence if fine.verified else coarse.confidence,
+            timings={**coarse.timings, "refine": _ms(t0, time.perf_counter())},
+            diagnostics={**fine.diagnostics, "base": coarse.diagnostics},
+        )
 
 
 ESTIMATORS: dict[str, Callable[[EstimatorContext], PoseEstimator]] = {

@@ -28,10 +28,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from splatmap.camera import w2c_cv_from_c2w_cv
-from splatmap.camera import project
 from regsplatfacto.raster import rasterization
 from reloc.pose.scene import GaussianScene
+from splatmap.camera import project, w2c_cv_from_c2w_cv
 
 
 @dataclass(frozen=True)
@@ -67,8 +66,9 @@ class NovelViewConfig:
 
     def __post_init__(self):
         if self.count < 0 or self.max_tries < 1:
-            raise ValueError(f"NovelViewConfig: count must be >= 0 and max_tries >= 1, "
-                             f"got {self.count}, {self.max_tries}")  # fmt: skip
+            raise ValueError(
+                f"NovelViewConfig: count must be >= 0 and max_tries >= 1, got {self.count}, {self.max_tries}"
+            )
         if not 0.0 <= self.min_coverage <= 1.0:
             raise ValueError(f"NovelViewConfig.min_coverage is a quantile in [0, 1], got {self.min_coverage}")
         if len(self.up) != 3 or not math.isfinite(sum(self.up)) or math.hypot(*self.up) < 1e-6:
@@ -117,8 +117,14 @@ class GroundHeight:
         return torch.from_numpy(out)
 
 
-def sample_poses(keyframes_c2w_cv: Tensor, ground: GroundHeight, extent: float, count: int, cfg: NovelViewConfig,
-                 generator: torch.Generator) -> tuple[Tensor, Tensor]:  # fmt: skip
+def sample_poses(
+    keyframes_c2w_cv: Tensor,
+    ground: GroundHeight,
+    extent: float,
+    count: int,
+    cfg: NovelViewConfig,
+    generator: torch.Generator,
+) -> tuple[Tensor, Tensor]:
     """`count` camera-to-submap poses `[count, 4, 4]` (OpenCV axes), each a random keyframe of
     `keyframes_c2w_cv [C, 4, 4]` moved sideways and turned about `ground.up` as `cfg` says, at the
     keyframe's height above the ground (terrain following: a sideways move on a slope would
@@ -127,7 +133,7 @@ def sample_poses(keyframes_c2w_cv: Tensor, ground: GroundHeight, extent: float, 
     kf = keyframes_c2w_cv.double()
     up = ground.up
     pick = torch.randint(len(kf), (count,), generator=generator)
-    u = lambda: torch.rand(count, generator=generator, dtype=torch.float64)  # noqa: E731
+    u = lambda: torch.rand(count, generator=generator, dtype=torch.float64)
     phi, radius = 2 * math.pi * u(), cfg.max_offset * extent * u().sqrt()  # uniform over the disc
     sideways = phi.cos()[:, None] * ground.e1 + phi.sin()[:, None] * ground.e2
     centres = kf[pick, :3, 3] + radius[:, None] * sideways
@@ -149,8 +155,9 @@ def _scaled_K(K: Tensor, sx: float, sy: float) -> Tensor:
     return out
 
 
-def cell_coverage(points: Tensor, c2w_cv: Tensor, K: Tensor, width: int, height: int,
-                  grid: tuple[int, int] = (12, 16)) -> Tensor:  # fmt: skip
+def cell_coverage(
+    points: Tensor, c2w_cv: Tensor, K: Tensor, width: int, height: int, grid: tuple[int, int] = (12, 16)
+) -> Tensor:
     """`[V]`: the share of a `grid` (rows, columns) of image cells that some of `points [P, 3]`
     (submap frame) project into, per camera `c2w_cv [V, 4, 4]` (intrinsics `K`, `width x height`):
     a render's coverage without the render (no occlusion; milliseconds)."""
@@ -165,8 +172,9 @@ def cell_coverage(points: Tensor, c2w_cv: Tensor, K: Tensor, width: int, height:
 
 
 @torch.no_grad()
-def render_rgb(scene: GaussianScene, c2w_cv: Tensor, K: Tensor, width: int, height: int,
-               device: str = "cpu") -> tuple[Tensor, Tensor]:  # fmt: skip
+def render_rgb(
+    scene: GaussianScene, c2w_cv: Tensor, K: Tensor, width: int, height: int, device: str = "cpu"
+) -> tuple[Tensor, Tensor]:
     """Renders `([V, height, width, 3]` RGB in [0, 1] on black, `[V, height, width]` opacity) of
     `scene` from `c2w_cv [V, 4, 4]` with intrinsics `K [3, 3]`, one camera at a time (the reference
     rasterizer's memory grows with the cameras). gsplat on CUDA, the torch reference elsewhere."""
@@ -175,16 +183,24 @@ def render_rgb(scene: GaussianScene, c2w_cv: Tensor, K: Tensor, width: int, heig
     args = [t.to(device) for t in (scene.means, scene.quats, scene.scales, scene.opacities, colours)]
     rgbs, alphas = [], []
     for c2w in c2w_cv:
-        rgb, alpha, _ = rasterization(*args, w2c_cv_from_c2w_cv(c2w.to(device))[None], K.to(device)[None], width,
-                                      height, sh_degree=sh_degree)  # fmt: skip
+        rgb, alpha, _ = rasterization(
+            *args, w2c_cv_from_c2w_cv(c2w.to(device))[None], K.to(device)[None], width, height, sh_degree=sh_degree
+        )
         rgbs.append(rgb[0].clamp(0, 1).cpu())
         alphas.append(alpha[0, ..., 0].cpu())
     return torch.stack(rgbs), torch.stack(alphas)
 
 
-def render_novel_views(scene: GaussianScene, keyframes_c2w_cv: Tensor, K: Tensor, width: int, height: int,
-                       extent: float, cfg: NovelViewConfig,
-                       device: str = "cpu") -> tuple[np.ndarray, Tensor, int]:  # fmt: skip
+def render_novel_views(
+    scene: GaussianScene,
+    keyframes_c2w_cv: Tensor,
+    K: Tensor,
+    width: int,
+    height: int,
+    extent: float,
+    cfg: NovelViewConfig,
+    device: str = "cpu",
+) -> tuple[np.ndarray, Tensor, int]:
     """Up to `cfg.count` rendered views for keyframes of size `width x height` and intrinsics `K`.
 
     Returns `(images [V, height, width, 3] uint8, c2w_cv [V, 4, 4], tries)`; V < count only when
@@ -219,8 +235,9 @@ def render_novel_views(scene: GaussianScene, keyframes_c2w_cv: Tensor, K: Tensor
         ok = (alpha > 0.5).float().mean((1, 2)) >= threshold
         kept += int(ok.sum())
         if ok.any():
-            full = F.interpolate(rgb[ok].permute(0, 3, 1, 2), size=(height, width), mode="bilinear",
-                                 align_corners=False)  # fmt: skip
+            full = F.interpolate(
+                rgb[ok].permute(0, 3, 1, 2), size=(height, width), mode="bilinear", align_corners=False
+            )
             kept_img.append((full.permute(0, 2, 3, 1) * 255 + 0.5).clamp(0, 255).to(torch.uint8).numpy())
             kept_pose.append(poses[ok])
     if not kept_pose:

@@ -10,8 +10,9 @@ along the OpenCV camera's z, one value per pixel, 0 (or non-finite) = invalid.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Literal, NamedTuple, Optional, Sequence
+from typing import Literal, NamedTuple
 
 import cv2
 import numpy as np
@@ -48,8 +49,9 @@ class PnPConfig:
     min_inliers: int = 12  # below this, the pose is not trusted
 
 
-def lift_keypoints(pixels: np.ndarray, depth: np.ndarray, K: np.ndarray, c2w_cv: np.ndarray
-                   ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+def lift_keypoints(
+    pixels: np.ndarray, depth: np.ndarray, K: np.ndarray, c2w_cv: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """`(points [N, 3] submap frame, valid [N] bool)` for pixels `[N, 2]` (centres at +0.5) of a
     camera with depth `[H, W]`, `K` and `c2w_cv`. Depth is read at the nearest pixel (pixel i covers
     [i, i + 1), so its index is floor(x)); outside the image or invalid depth -> valid False, point 0."""
@@ -70,21 +72,36 @@ def lift_keypoints(pixels: np.ndarray, depth: np.ndarray, K: np.ndarray, c2w_cv:
 SOLVER_FLAGS = {"epnp": cv2.SOLVEPNP_EPNP, "ap3p": cv2.SOLVEPNP_AP3P}
 
 
-def _result(c2w_cv: Optional[np.ndarray], inliers: np.ndarray, matches: Sequence[int] = (),
-            correspondences: Sequence[int] = (), failure: str = "") -> PoseResult:
+def _result(
+    c2w_cv: np.ndarray | None,
+    inliers: np.ndarray,
+    matches: Sequence[int] = (),
+    correspondences: Sequence[int] = (),
+    failure: str = "",
+) -> PoseResult:
     """A PnP `PoseResult`: confidence = the inlier share of the correspondences. Diagnostics:
     `inliers`, `correspondences` (counts), `inlier_mask [N]` bool over the pooled correspondences,
     `matches_per_reference` (descriptor matches), `correspondences_per_reference` (those with depth)."""
     n, k = len(inliers), int(inliers.sum())
-    diagnostics = {"inliers": k, "correspondences": n, "inlier_mask": inliers,
-                   "matches_per_reference": list(matches), "correspondences_per_reference": list(correspondences)}
+    diagnostics = {
+        "inliers": k,
+        "correspondences": n,
+        "inlier_mask": inliers,
+        "matches_per_reference": list(matches),
+        "correspondences_per_reference": list(correspondences),
+    }
     confidence = k / max(1, n) if c2w_cv is not None else 0.0
     return PoseResult(c2w_cv, confidence, failure=failure, diagnostics=diagnostics)
 
 
-def solve_pnp(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, config: PnPConfig = PnPConfig(),
-              matches_per_reference: Sequence[int] = (), correspondences_per_reference: Sequence[int] = (),
-              ) -> PoseResult:  # fmt: skip
+def solve_pnp(
+    points: np.ndarray,
+    pixels: np.ndarray,
+    K: np.ndarray,
+    config: PnPConfig = PnPConfig(),
+    matches_per_reference: Sequence[int] = (),
+    correspondences_per_reference: Sequence[int] = (),
+) -> PoseResult:
     """RANSAC PnP + Levenberg-Marquardt refinement on the inliers, from submap points `[N, 3]` and
     their query pixels `[N, 2]` (centres at +0.5, like `K [3, 3]`); diagnostics as `_result`. Never
     raises on too little or degenerate data: returns a result with `c2w_cv None` and a `failure`."""
@@ -97,9 +114,16 @@ def solve_pnp(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, config: PnP
     img = np.ascontiguousarray(pixels, np.float64)
     Kd = np.asarray(K, np.float64)
     try:
-        ok, rvec, tvec, idx = cv2.solvePnPRansac(obj, img, Kd, None, iterationsCount=config.iterations,
-                                                 reprojectionError=config.reprojection_px,
-                                                 confidence=config.confidence, flags=SOLVER_FLAGS[config.solver])  # fmt: skip
+        ok, rvec, tvec, idx = cv2.solvePnPRansac(
+            obj,
+            img,
+            Kd,
+            None,
+            iterationsCount=config.iterations,
+            reprojectionError=config.reprojection_px,
+            confidence=config.confidence,
+            flags=SOLVER_FLAGS[config.solver],
+        )
     except cv2.error as e:
         return _result(None, none, matches, corr, f"solvePnPRansac failed: {e.msg}")
     if not ok or idx is None:
@@ -107,8 +131,9 @@ def solve_pnp(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, config: PnP
     inliers = np.zeros(n, bool)
     inliers[idx.ravel()] = True
     if inliers.sum() < config.min_inliers:
-        return _result(None, inliers, matches, corr,
-                       f"too few RANSAC inliers ({int(inliers.sum())} < {config.min_inliers})")
+        return _result(
+            None, inliers, matches, corr, f"too few RANSAC inliers ({int(inliers.sum())} < {config.min_inliers})"
+        )
     rvec, tvec = cv2.solvePnPRefineLM(obj[inliers], img[inliers], Kd, None, rvec, tvec)
     # OpenCV returns world(submap)-to-camera: x_cam = R x_world + t; invert to camera-to-submap.
     w2c = rigid(cv2.Rodrigues(rvec)[0], tvec.ravel())
@@ -127,8 +152,16 @@ def reprojection_errors(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, c
     return np.where(z > 1e-9, err, np.inf)
 
 
-def refine_pnp(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, c2w_init: np.ndarray, reprojection_px: float,
-               min_inliers: int = 12, widen: Sequence[float] = (4.0, 2.0), max_rounds: int = 2) -> PoseResult:  # fmt: skip
+def refine_pnp(
+    points: np.ndarray,
+    pixels: np.ndarray,
+    K: np.ndarray,
+    c2w_init: np.ndarray,
+    reprojection_px: float,
+    min_inliers: int = 12,
+    widen: Sequence[float] = (4.0, 2.0),
+    max_rounds: int = 2,
+) -> PoseResult:
     """PnP started from a pose instead of RANSAC: Levenberg-Marquardt on the reprojection inliers.
 
     The inliers are taken at `widen[i] x reprojection_px` for each factor in `widen` (the start
@@ -147,24 +180,35 @@ def refine_pnp(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, c2w_init: 
     for i, factor in enumerate([*widen] + [1.0] * max_rounds):
         new = reprojection_errors(obj, img, Kd, c2w) < factor * reprojection_px
         if new.sum() < max(min_inliers, 4):
-            return _result(None, new, failure=f"too few inliers around the start ({int(new.sum())} < "
-                                              f"{max(min_inliers, 4)} within {factor * reprojection_px:.3g} px)")
+            return _result(
+                None,
+                new,
+                failure=f"too few inliers around the start ({int(new.sum())} < "
+                f"{max(min_inliers, 4)} within {factor * reprojection_px:.3g} px)",
+            )
         if i >= len(widen) and np.array_equal(new, inliers):
             break
         inliers = new
         w2c = invert_rigid(c2w)
-        rvec, tvec = cv2.solvePnPRefineLM(obj[inliers], img[inliers], Kd, None, cv2.Rodrigues(w2c[:3, :3])[0],
-                                          w2c[:3, 3].reshape(3, 1).copy())  # fmt: skip
+        rvec, tvec = cv2.solvePnPRefineLM(
+            obj[inliers], img[inliers], Kd, None, cv2.Rodrigues(w2c[:3, :3])[0], w2c[:3, 3].reshape(3, 1).copy()
+        )
         c2w = invert_rigid(rigid(cv2.Rodrigues(rvec)[0], tvec.ravel()))
     inliers = reprojection_errors(obj, img, Kd, c2w) < reprojection_px
     if inliers.sum() < min_inliers:
-        return _result(None, inliers,
-                       failure=f"too few inliers after refinement ({int(inliers.sum())} < {min_inliers})")
+        return _result(
+            None, inliers, failure=f"too few inliers after refinement ({int(inliers.sum())} < {min_inliers})"
+        )
     return _result(c2w, inliers)
 
 
-def estimate_pose_pnp(query_image: np.ndarray, K_query: np.ndarray, references: Sequence[Reference],
-                      config: PnPConfig = PnPConfig(), matcher: Optional[Matcher] = None) -> PoseResult:
+def estimate_pose_pnp(
+    query_image: np.ndarray,
+    K_query: np.ndarray,
+    references: Sequence[Reference],
+    config: PnPConfig = PnPConfig(),
+    matcher: Matcher | None = None,
+) -> PoseResult:
     """Pose of the query camera (`c2w_cv [4, 4]`, camera-to-submap) from retrieved references
     (`Reference` or `(image, K, c2w_cv, depth)` tuples, all in one submap frame).
 
@@ -180,8 +224,9 @@ def estimate_pose_pnp(query_image: np.ndarray, K_query: np.ndarray, references: 
             raise ValueError(f"reference depth {ref.depth.shape} does not match its image {ref.image.shape[:2]}")
         r = matcher.extract(ref.image)
         pairs = matcher.match(q, r)
-        points, valid = lift_keypoints(r.keypoints[pairs[:, 1]], ref.depth, np.asarray(ref.K, np.float64),
-                                       np.asarray(ref.c2w_cv, np.float64))  # fmt: skip
+        points, valid = lift_keypoints(
+            r.keypoints[pairs[:, 1]], ref.depth, np.asarray(ref.K, np.float64), np.asarray(ref.c2w_cv, np.float64)
+        )
         pts3d.append(points[valid])
         pts2d.append(q.keypoints[pairs[valid, 0]])
         n_matches.append(len(pairs))

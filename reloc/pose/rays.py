@@ -15,7 +15,7 @@ Differences from the published 6DGS code:
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import NamedTuple, Optional
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -64,8 +64,9 @@ def _seen_by(means: Tensor, c2w_cv: Tensor, K: Tensor, width: int, height: int) 
     return torch.stack(cols, dim=1)
 
 
-def cast_rays(scene: GaussianScene, c2w_cv: Tensor, K: Tensor, width: int, height: int,
-              config: RayConfig = RayConfig()) -> RaySet:  # fmt: skip
+def cast_rays(
+    scene: GaussianScene, c2w_cv: Tensor, K: Tensor, width: int, height: int, config: RayConfig = RayConfig()
+) -> RaySet:
     """The ray set of `scene` given its keyframes.
 
     Args:
@@ -82,10 +83,18 @@ def cast_rays(scene: GaussianScene, c2w_cv: Tensor, K: Tensor, width: int, heigh
     voxel = config.voxel_fraction * extent if config.voxel_fraction > 0 else None
     g = torch.Generator().manual_seed(config.seed)
     idx = select_casting_gaussians(
-        scene.opacities, scene.scales, counts, means=scene.means, quats=scene.quats, min_opacity=config.min_opacity,
-        min_views=config.min_views, max_aspect=config.max_aspect, voxel_size=voxel, max_count=config.max_gaussians,
+        scene.opacities,
+        scene.scales,
+        counts,
+        means=scene.means,
+        quats=scene.quats,
+        min_opacity=config.min_opacity,
+        min_views=config.min_views,
+        max_aspect=config.max_aspect,
+        voxel_size=voxel,
+        max_count=config.max_gaussians,
         generator=g,
-    )  # fmt: skip
+    )
     origins, dirs = ellicell_rays(scene.means[idx], scene.quats[idx], scene.scales[idx], config.cells)  # [P, R, 3]
     seen = _seen_by(scene.means[idx], c2w_cv, K, width, height)  # [P, C]
     to_cam = torch.nn.functional.normalize(centres[None, None] - origins[:, :, None], dim=-1)  # [P, R, C, 3]
@@ -99,6 +108,6 @@ def cast_rays(scene: GaussianScene, c2w_cv: Tensor, K: Tensor, width: int, heigh
     return RaySet(origins=o, directions=d, colours=scene.colours(gid, -d), gaussian=gid, means=scene.means[gid])
 
 
-def restrict(rays: RaySet, keep: Optional[Tensor]) -> RaySet:
+def restrict(rays: RaySet, keep: Tensor | None) -> RaySet:
     """The rays where `keep [N]` (bool or indices) is set."""
     return rays if keep is None else RaySet(*(t[keep] for t in rays))

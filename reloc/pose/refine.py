@@ -13,8 +13,8 @@ Frames: submap frame in metres; cameras in OpenCV axes; `c2w_cv` is camera-to-su
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, Optional
 
 import numpy as np
 
@@ -43,8 +43,15 @@ class RefineConfig:
     """Stop once a verified round moves the pose less than both."""
 
 
-def refine_pose(query_image: np.ndarray, K: np.ndarray, c2w_init: np.ndarray, render: Renderer, matcher: Matcher,
-                config: RefineConfig = RefineConfig(), pnp: PnPConfig = PnPConfig()) -> PoseResult:  # fmt: skip
+def refine_pose(
+    query_image: np.ndarray,
+    K: np.ndarray,
+    c2w_init: np.ndarray,
+    render: Renderer,
+    matcher: Matcher,
+    config: RefineConfig = RefineConfig(),
+    pnp: PnPConfig = PnPConfig(),
+) -> PoseResult:
     """Refine `c2w_init [4, 4]` (camera-to-submap) of `query_image [H, W, 3]` with intrinsics
     `K [3, 3]` against the Gaussians that `render` draws, each round rendering at the query's own
     size and intrinsics, matching with `matcher` and solving with `pnp`'s RANSAC settings (the PnP
@@ -59,12 +66,18 @@ def refine_pose(query_image: np.ndarray, K: np.ndarray, c2w_init: np.ndarray, re
     K = np.asarray(K, np.float64)
     start = c2w = np.asarray(c2w_init, np.float64)
     rounds: list[dict] = []
-    verified: Optional[tuple[np.ndarray, int, int]] = None
+    verified: tuple[np.ndarray, int, int] | None = None
     for _ in range(config.rounds):
         rgb, depth = render(c2w, K, w, h)
         res = estimate_pose_pnp(query_image, K, [Reference(rgb, K, c2w, depth)], pnp, matcher)
-        row = {"inliers": res.diagnostics["inliers"], "correspondences": res.diagnostics["correspondences"],
-               "shift_m": None, "rotation_deg": None, "verified": False, "failure": res.failure}  # fmt: skip
+        row = {
+            "inliers": res.diagnostics["inliers"],
+            "correspondences": res.diagnostics["correspondences"],
+            "shift_m": None,
+            "rotation_deg": None,
+            "verified": False,
+            "failure": res.failure,
+        }
         rounds.append(row)
         if not res.ok:
             break
@@ -79,5 +92,9 @@ def refine_pose(query_image: np.ndarray, K: np.ndarray, c2w_init: np.ndarray, re
     if verified is None:
         return PoseResult(start, diagnostics={"inliers": 0, "correspondences": 0, "rounds": rounds})
     c2w, inliers, correspondences = verified
-    return PoseResult(c2w, 1.0 + inliers / max(1, correspondences), verified=True,
-                      diagnostics={"inliers": inliers, "correspondences": correspondences, "rounds": rounds})
+    return PoseResult(
+        c2w,
+        1.0 + inliers / max(1, correspondences),
+        verified=True,
+        diagnostics={"inliers": inliers, "correspondences": correspondences, "rounds": rounds},
+    )

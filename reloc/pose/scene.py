@@ -48,9 +48,15 @@ class GaussianScene:
         p = {k: v.detach().float().cpu() for k, v in model.gauss_params.items()}
         degree = int(model.config.sh_degree)
         sh = torch.cat([p["features_dc"][:, None, :], p["features_rest"]], dim=1)
-        return cls(means=p["means"], quats=p["quats"], scales=p["scales"].exp(),
-                   opacities=torch.sigmoid(p["opacities"]).reshape(-1), sh=sh, sh_degree=degree,
-                   sigmoid_colours=degree == 0)  # fmt: skip
+        return cls(
+            means=p["means"],
+            quats=p["quats"],
+            scales=p["scales"].exp(),
+            opacities=torch.sigmoid(p["opacities"]).reshape(-1),
+            sh=sh,
+            sh_degree=degree,
+            sigmoid_colours=degree == 0,
+        )
 
     @classmethod
     def from_points(cls, xyz: Tensor, rgb: Tensor, opacity: float = 0.9, neighbours: int = 3) -> GaussianScene:
@@ -64,8 +70,14 @@ class GaussianScene:
         s = torch.from_numpy(dist[:, 1:].mean(1)).float().clamp_min(1e-4)
         n = len(pts)
         sh = ((rgb.float() - 0.5) / 0.28209479177387814)[:, None, :]  # DC coefficient of colour rgb
-        return cls(means=xyz.float(), quats=torch.tensor([[1.0, 0, 0, 0]]).expand(n, 4).clone(),
-                   scales=s[:, None].expand(n, 3).clone(), opacities=torch.full((n,), opacity), sh=sh, sh_degree=0)
+        return cls(
+            means=xyz.float(),
+            quats=torch.tensor([[1.0, 0, 0, 0]]).expand(n, 4).clone(),
+            scales=s[:, None].expand(n, 3).clone(),
+            opacities=torch.full((n,), opacity),
+            sh=sh,
+            sh_degree=0,
+        )
 
     def colours(self, index: Tensor, view_dirs: Tensor) -> Tensor:
         """RGB `[M, 3]` of Gaussians `index [M]` seen along `view_dirs [M, 3]` (from a camera

@@ -29,7 +29,7 @@ out in the submap frame (metres), camera axes OpenCV.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from typing import Literal, Optional
+from typing import Literal
 
 import numpy as np
 import torch
@@ -65,7 +65,8 @@ class SixDGSConfig:
     dir_freqs: int = 8
     rgb_freqs: int = 6
     grid_freqs: int = 3
-    """Fourier frequencies (2^0 .. 2^(F-1), no pi, as the paper) of positions, directions, colours and patch rows/columns."""
+    """Fourier frequencies (2^0 .. 2^(F-1), no pi, as the paper) of positions, directions, colours
+    and patch rows/columns."""
     top_k: int = 100
     """Rays used in the solve, at most one per Gaussian (paper: 100)."""
     centre_threshold: float = 0.03
@@ -115,8 +116,17 @@ class RayEncoder(nn.Module):
 
     def forward(self, origins_n: Tensor, directions: Tensor, colours: Tensor) -> Tensor:
         c = self.cfg
-        x = torch.cat([origins_n, directions, colours, fourier(origins_n, c.pos_freqs), fourier(directions, c.dir_freqs),
-                       fourier(colours, c.rgb_freqs)], dim=-1)  # fmt: skip
+        x = torch.cat(
+            [
+                origins_n,
+                directions,
+                colours,
+                fourier(origins_n, c.pos_freqs),
+                fourier(directions, c.dir_freqs),
+                fourier(colours, c.rgb_freqs),
+            ],
+            dim=-1,
+        )
         return self.tail(torch.cat([self.head(x), x], dim=-1))
 
 
@@ -147,7 +157,7 @@ class SixDGS(nn.Module):
         for lin in (self.query, self.key, self.match_query, self.match_key):  # as the paper's attention
             nn.init.xavier_uniform_(lin.weight)
             nn.init.zeros_(lin.bias)
-        self._keys: Optional[Tensor] = None  # cached at inference: the keys depend on the submap only
+        self._keys: Tensor | None = None  # cached at inference: the keys depend on the submap only
 
     @property
     def rays(self) -> RaySet:
@@ -185,7 +195,7 @@ class SixDGS(nn.Module):
         softmax runs over rays)."""
         return self.query(tokens) @ self.ray_keys()[0].T * self.cfg.dim**-0.5
 
-    def match_logits(self, tokens: Tensor, rays: Optional[Tensor] = None) -> Tensor:
+    def match_logits(self, tokens: Tensor, rays: Tensor | None = None) -> Tensor:
         """`[B, M, K]` the same for the ray-to-patch correspondences (softmax over patches), for the
         rays `rays [K]` (all when None)."""
         keys = self.ray_keys()[1]
@@ -209,7 +219,9 @@ def top_rays_one_per_gaussian(scores: Tensor, gaussian: Tensor, k: int) -> Tenso
     best.scatter_reduce_(0, gaussian, scores, reduce="amax")
     is_best = scores >= best[gaussian]
     ray = torch.arange(len(scores), device=scores.device)
-    first = torch.full_like(best, len(scores), dtype=torch.long).scatter_reduce_(0, gaussian[is_best], ray[is_best], "amin")
+    first = torch.full_like(best, len(scores), dtype=torch.long).scatter_reduce_(
+        0, gaussian[is_best], ray[is_best], "amin"
+    )
     winners = first[first < len(scores)]
     return winners[scores[winners].topk(min(k, len(winners))).indices]
 
@@ -235,8 +247,13 @@ def _failure(mode: str, reason: str) -> PoseResult:
 
 
 @torch.no_grad()
-def estimate_pose(model: SixDGS, patches: PatchFeatures, K: Tensor, mode: Mode = "improved",
-                  generator: Optional[np.random.Generator] = None) -> PoseResult:  # fmt: skip
+def estimate_pose(
+    model: SixDGS,
+    patches: PatchFeatures,
+    K: Tensor,
+    mode: Mode = "improved",
+    generator: np.random.Generator | None = None,
+) -> PoseResult:
     """The pose of the one image in `patches` in `model`'s submap, with the confidence of the
     module docstring (`paper`: the top rays' share of the score mass). Diagnostics: `mode`, the
     solvers' inlier fractions and residuals, `solver` (`improved`: "pnp" or "lines").
@@ -256,7 +273,9 @@ def estimate_pose(model: SixDGS, patches: PatchFeatures, K: Tensor, mode: Mode =
     scores = ray_scores(logits)
     rays = model.rays
     # One ranking serves both: the top_k solve rays are the head of the (sorted) PnP rays.
-    ranked = top_rays_one_per_gaussian(scores, rays.gaussian, max(cfg.top_k, cfg.pnp_top_k if mode == "improved" else 0))
+    ranked = top_rays_one_per_gaussian(
+        scores, rays.gaussian, max(cfg.top_k, cfg.pnp_top_k if mode == "improved" else 0)
+    )
     top = ranked[: cfg.top_k]
     # The solvers work on a few hundred rays: many small steps, faster in NumPy on the host than as
     # torch ops or GPU launches.
@@ -279,25 +298,38 @@ def estimate_pose(model: SixDGS, patches: PatchFeatures, K: Tensor, mode: Mode =
             R = np.stack([x, np.cross(z, x), z], axis=1)  # columns: camera axes in the submap frame
             confidence = details["top_score_share"]
         else:
-            rc = robust_centre_from_lines(o, d, w, threshold=cfg.centre_threshold * float(model.scale),
-                                          generator=generator)  # fmt: skip
+            rc = robust_centre_from_lines(
+                o, d, w, threshold=cfg.centre_threshold * float(model.scale), generator=generator
+            )
             centre = rc.centre
             details.update(centre_inlier_fraction=rc.inlier_fraction, centre_residual_m=rc.residual)
-            pix = soft_argmax_pixels(model.match_logits(tokens, ranked)[0], patches).double().cpu().numpy()  # [len(ranked), 2]
+            pix = (
+                soft_argmax_pixels(model.match_logits(tokens, ranked)[0], patches).double().cpu().numpy()
+            )  # [len(ranked), 2]
             means = rays.means[ranked].double().cpu().numpy()
             patch_px = float((patches.pixels[1] - patches.pixels[0]).abs().max()) if M > 1 else 1.0
             Kh = torch.as_tensor(K).double().cpu().numpy()  # on the host, with the solvers
             thr = float(np.degrees(np.arctan(cfg.rotation_threshold_patches * patch_px / float(Kh[0, 0]))))
-            rot = rotation_from_correspondences(centre, means[: len(top)], pix[: len(top)], Kh, w,
-                                                threshold_deg=thr, generator=generator)  # fmt: skip
+            rot = rotation_from_correspondences(
+                centre, means[: len(top)], pix[: len(top)], Kh, w, threshold_deg=thr, generator=generator
+            )
             R = rot.rotation
             confidence = rc.inlier_fraction * rot.inlier_fraction
-            details.update(rotation_inlier_fraction=rot.inlier_fraction, rotation_residual_deg=rot.residual_deg,
-                           rotation_threshold_deg=thr)  # fmt: skip
+            details.update(
+                rotation_inlier_fraction=rot.inlier_fraction,
+                rotation_residual_deg=rot.residual_deg,
+                rotation_threshold_deg=thr,
+            )
             # PnP on the matches of more Gaussians, refined from the line pose (no RANSAC: the line
             # pose is the start), kept when it agrees with the line centre.
-            pnp = refine_pnp(means[: cfg.pnp_top_k], pix[: cfg.pnp_top_k], Kh, c2w_from_rotation_centre(R, centre),
-                             reprojection_px=cfg.pnp_threshold_patches * patch_px, min_inliers=cfg.pnp_min_inliers)  # fmt: skip
+            pnp = refine_pnp(
+                means[: cfg.pnp_top_k],
+                pix[: cfg.pnp_top_k],
+                Kh,
+                c2w_from_rotation_centre(R, centre),
+                reprojection_px=cfg.pnp_threshold_patches * patch_px,
+                min_inliers=cfg.pnp_min_inliers,
+            )
             n_inliers, n_corr = pnp.diagnostics["inliers"], pnp.diagnostics["correspondences"]
             frac = n_inliers / max(1, n_corr)
             shift = float(np.linalg.norm(pnp.c2w_cv[:3, 3] - centre)) if pnp.ok else float("inf")
@@ -305,8 +337,9 @@ def estimate_pose(model: SixDGS, patches: PatchFeatures, K: Tensor, mode: Mode =
             if pnp.ok and frac >= cfg.pnp_min_inlier_fraction and shift <= cfg.pnp_max_shift * float(model.scale):
                 details["solver"] = "pnp"
                 return PoseResult(pnp.c2w_cv, frac, diagnostics=details)
-            details.update(pnp_failure=pnp.failure or "inlier fraction or shift from the line centre out of bounds",
-                           solver="lines")  # fmt: skip
+            details.update(
+                pnp_failure=pnp.failure or "inlier fraction or shift from the line centre out of bounds", solver="lines"
+            )
     except (DegenerateLinesError, DegenerateRotationError) as err:
         return _failure(mode, str(err))
     c2w = c2w_from_rotation_centre(R, centre)

@@ -23,7 +23,7 @@ import json
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Literal, NamedTuple, Optional
+from typing import Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -32,14 +32,13 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from torch import Tensor
 
-from splatmap.submap import load_submap
-from splatmap.camera import c2w_cv_from_gl, w2c_cv_from_c2w_cv
-from splatmap.camera import project
 from reloc.pose.backbone import Backbone, PatchFeatures
 from reloc.pose.novel_views import NovelViewConfig, render_novel_views
 from reloc.pose.rays import RaySet, cast_rays
 from reloc.pose.scene import GaussianScene
 from reloc.pose.sixdgs import SixDGS, SixDGSConfig
+from splatmap.camera import c2w_cv_from_gl, project, w2c_cv_from_c2w_cv
+from splatmap.submap import load_submap
 
 FORMAT = "reloc-6dgs-v1"
 
@@ -87,8 +86,10 @@ def views_from_submap(root: Path) -> TrainingViews:
     first = kfs[0].intrinsics
     for kf in kfs[1:]:
         if kf.intrinsics != first:
-            raise ValueError(f"{root}: keyframe {kf.name} has intrinsics {kf.intrinsics} unlike {kfs[0].name}'s "
-                             f"{first}; 6DGS needs one camera per submap")  # fmt: skip
+            raise ValueError(
+                f"{root}: keyframe {kf.name} has intrinsics {kf.intrinsics} unlike {kfs[0].name}'s "
+                f"{first}; 6DGS needs one camera per submap"
+            )
     images = np.stack([np.asarray(Image.open(kf.image_path).convert("RGB")) for kf in kfs])
     c2w = torch.from_numpy(np.stack([c2w_cv_from_gl(kf.c2w_gl) for kf in kfs])).float()
     return TrainingViews(images, torch.from_numpy(first.K()).float(), c2w, [kf.name for kf in kfs])
@@ -167,17 +168,29 @@ def _extract(backbone: Backbone, images: np.ndarray, chunk: int = 8) -> PatchFea
 def _save(path: Path, model: SixDGS, opt, step: int, tcfg: TrainConfig, history: list, source: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
-    torch.save({"format": FORMAT, "config": model.cfg.to_dict(), "train": tcfg.to_dict(), "step": step,
-                "feature_dim": model.image_norm.normalized_shape[0], "model": model.state_dict(),
-                "optimizer": opt.state_dict(), "history": history, "source": source}, tmp)  # fmt: skip
+    torch.save(
+        {
+            "format": FORMAT,
+            "config": model.cfg.to_dict(),
+            "train": tcfg.to_dict(),
+            "step": step,
+            "feature_dim": model.image_norm.normalized_shape[0],
+            "model": model.state_dict(),
+            "optimizer": opt.state_dict(),
+            "history": history,
+            "source": source,
+        },
+        tmp,
+    )
     tmp.replace(path)  # never a half-written checkpoint
 
 
 def _model_from_state(ckpt: dict, device) -> SixDGS:
     sd = ckpt["model"]
     rays = RaySet(*(sd[f"ray_{name}"] for name in RaySet._fields))
-    model = SixDGS(SixDGSConfig.from_dict(ckpt["config"]), ckpt["feature_dim"], rays, sd["centre"],
-                   float(sd["scale"]), sd["up_cv"])  # fmt: skip
+    model = SixDGS(
+        SixDGSConfig.from_dict(ckpt["config"]), ckpt["feature_dim"], rays, sd["centre"], float(sd["scale"]), sd["up_cv"]
+    )
     model.load_state_dict(sd)
     return model.to(device)
 
@@ -193,8 +206,9 @@ def load_sixdgs(path: Path, device: str = "cpu") -> SixDGS:
     return _model_from_state(ckpt, device).eval()
 
 
-def _with_novel_views(scene: GaussianScene, views: TrainingViews, extent: float, cfg: NovelViewConfig, device: str,
-                      progress: bool) -> tuple[TrainingViews, dict]:  # fmt: skip
+def _with_novel_views(
+    scene: GaussianScene, views: TrainingViews, extent: float, cfg: NovelViewConfig, device: str, progress: bool
+) -> tuple[TrainingViews, dict]:
     """The keyframes and `cfg.count` views rendered away from them (named `novel_0000`, ...), and
     a record of how many were rendered of how many poses drawn."""
     record = {"wanted": cfg.count, "rendered": 0, "poses_drawn": 0}
@@ -205,16 +219,25 @@ def _with_novel_views(scene: GaussianScene, views: TrainingViews, extent: float,
     record.update(rendered=len(images), poses_drawn=tries)
     if progress or len(images) < cfg.count:
         short = "; the rest failed the coverage tests" if len(images) < cfg.count else ""
-        Console().print(f"6DGS: {len(images)} of {cfg.count} views rendered away from the keyframes "
-                        f"({tries} poses drawn{short})")  # fmt: skip
+        Console().print(
+            f"6DGS: {len(images)} of {cfg.count} views rendered away from the keyframes ({tries} poses drawn{short})"
+        )
     names = views.names + [f"novel_{i:04d}" for i in range(len(images))]
     views = TrainingViews(np.concatenate([views.images, images]), views.K, torch.cat([views.c2w_cv, c2w]), names)
     return views, record
 
 
-def train_sixdgs(scene: GaussianScene, views: TrainingViews, backbone: Backbone, out: Path,
-                 cfg: SixDGSConfig = SixDGSConfig(), tcfg: TrainConfig = TrainConfig(), device: str = "cpu",
-                 source: Optional[dict] = None, progress: bool = True) -> SixDGS:  # fmt: skip
+def train_sixdgs(
+    scene: GaussianScene,
+    views: TrainingViews,
+    backbone: Backbone,
+    out: Path,
+    cfg: SixDGSConfig = SixDGSConfig(),
+    tcfg: TrainConfig = TrainConfig(),
+    device: str = "cpu",
+    source: dict | None = None,
+    progress: bool = True,
+) -> SixDGS:
     """Train (or resume, or just load when finished) the 6DGS module of one submap, saved at `out`.
 
     A checkpoint at `out` with other settings is an error, not silently overwritten.
@@ -252,8 +275,14 @@ def train_sixdgs(scene: GaussianScene, views: TrainingViews, backbone: Backbone,
     tokens = feats.features.to(device)
     source = {**(source or {}), "novel_views": novel}
     model.train()
-    columns = [TextColumn("6DGS {task.fields[name]}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-               TextColumn("loss {task.fields[loss]}"), TimeElapsedColumn(), TimeRemainingColumn()]  # fmt: skip
+    columns = [
+        TextColumn("6DGS {task.fields[name]}"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total}"),
+        TextColumn("loss {task.fields[loss]}"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+    ]
     with Progress(*columns, disable=not progress, transient=False) as bar:
         task = bar.add_task("train", total=tcfg.steps, completed=step, name=out.parent.parent.name, loss="-")
         while step < tcfg.steps:
@@ -264,8 +293,9 @@ def train_sixdgs(scene: GaussianScene, views: TrainingViews, backbone: Backbone,
             l_score = score_loss(logits, targets.scores[pick], tcfg.loss)
             loss = l_score
             if tcfg.correspondence_weight > 0:
-                loss = loss + tcfg.correspondence_weight * correspondence_loss(match, targets.patch[pick],
-                                                                               targets.weight[pick])  # fmt: skip
+                loss = loss + tcfg.correspondence_weight * correspondence_loss(
+                    match, targets.patch[pick], targets.weight[pick]
+                )
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -275,8 +305,16 @@ def train_sixdgs(scene: GaussianScene, views: TrainingViews, backbone: Backbone,
                 bar.update(task, completed=step, loss=f"{float(loss.detach()):.4f}")
             if step % tcfg.save_every == 0 or step == tcfg.steps:
                 _save(out, model, opt, step, tcfg, history, source)
-    (out.with_suffix(".json")).write_text(json.dumps({"config": cfg.to_dict(), "train": tcfg.to_dict(),
-                                                      "rays": int(model.ray_origins.shape[0]), "source": source,
-                                                      "history": history}, indent=1))  # fmt: skip
+    (out.with_suffix(".json")).write_text(
+        json.dumps(
+            {
+                "config": cfg.to_dict(),
+                "train": tcfg.to_dict(),
+                "rays": int(model.ray_origins.shape[0]),
+                "source": source,
+                "history": history,
+            },
+            indent=1,
+        )
+    )
     return model.eval()
-

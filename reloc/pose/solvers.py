@@ -13,7 +13,7 @@ than the arithmetic. Inputs may be any array-likes (CPU tensors included).
 from __future__ import annotations
 
 import math
-from typing import NamedTuple, Optional
+from typing import NamedTuple
 
 import numpy as np
 
@@ -42,7 +42,7 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-300)
 
 
-def _rng(generator: Optional[np.random.Generator]) -> np.random.Generator:
+def _rng(generator: np.random.Generator | None) -> np.random.Generator:
     return np.random.default_rng(0) if generator is None else generator
 
 
@@ -80,8 +80,9 @@ def lines_condition(directions, weights=None) -> np.ndarray:
     return ev[..., 0] / np.maximum(ev[..., 2], 1e-300)
 
 
-def centre_from_lines(origins, directions, weights=None, *, min_condition: float = 1e-6,
-                      on_degenerate: str = "raise") -> np.ndarray:  # fmt: skip
+def centre_from_lines(
+    origins, directions, weights=None, *, min_condition: float = 1e-6, on_degenerate: str = "raise"
+) -> np.ndarray:
     """Point nearest to weighted lines: `argmin_c sum_i w_i ||(I - d_i d_i^T)(c - o_i)||^2`.
 
     Closed form: `A c = b` with `A = sum w (I - d d^T)`, `b = sum w (I - d d^T) o` (origins are
@@ -106,7 +107,8 @@ def centre_from_lines(origins, directions, weights=None, *, min_condition: float
     if bad.any() and on_degenerate == "raise":
         worst = float(cond.min())
         raise DegenerateLinesError(
-            f"lines are degenerate (parallel or zero weight): condition {worst:.3g} < {min_condition:g}", worst)
+            f"lines are degenerate (parallel or zero weight): condition {worst:.3g} < {min_condition:g}", worst
+        )
     A_safe = np.where(bad[..., None, None], np.eye(3), A)
     c = np.linalg.solve(A_safe, b[..., None])[..., 0] + o_bar
     return np.where(bad[..., None], np.nan, c)
@@ -166,9 +168,17 @@ class _LineForms(NamedTuple):
         return float(ev[0] / max(ev[2], 1e-300))
 
 
-def robust_centre_from_lines(origins, directions, weights=None, *, threshold: float, hypotheses: int = 256,
-                             iters: int = 10, min_condition: float = 1e-6,
-                             generator: Optional[np.random.Generator] = None) -> RobustCentre:  # fmt: skip
+def robust_centre_from_lines(
+    origins,
+    directions,
+    weights=None,
+    *,
+    threshold: float,
+    hypotheses: int = 256,
+    iters: int = 10,
+    min_condition: float = 1e-6,
+    generator: np.random.Generator | None = None,
+) -> RobustCentre:
     """Outlier-tolerant centre: RANSAC over line pairs, then Cauchy IRLS on the perpendicular distances.
 
     Each hypothesis is the point nearest to two lines drawn with probability ~ weights; it scores
@@ -188,7 +198,8 @@ def robust_centre_from_lines(origins, directions, weights=None, *, threshold: fl
     condition = lines.condition(w0)
     if not condition >= min_condition:
         raise DegenerateLinesError(
-            f"lines are degenerate (parallel or zero weight): condition {condition:.3g} < {min_condition:g}", condition)
+            f"lines are degenerate (parallel or zero weight): condition {condition:.3g} < {min_condition:g}", condition
+        )
     best = lines.solve(w0)
     if M >= 2 and hypotheses > 0:
         pairs = _rng(generator).choice(M, size=(hypotheses, 2), p=w0 / w0.sum())
@@ -212,15 +223,20 @@ def robust_centre_from_lines(origins, directions, weights=None, *, threshold: fl
     w = w0 / (1 + (dist / threshold) ** 2)
     condition = lines.condition(w)
     if not condition >= min_condition:
-        raise DegenerateLinesError(f"IRLS weights leave the lines degenerate: condition {condition:.3g} < {min_condition:g}",
-                                   condition)  # fmt: skip
+        raise DegenerateLinesError(
+            f"IRLS weights leave the lines degenerate: condition {condition:.3g} < {min_condition:g}", condition
+        )
     inl = dist < threshold
     wi = w0 * inl
     return RobustCentre(
-        centre=best + lines.o_bar, inliers=inl, distances=dist, weights=w, condition=condition,
+        centre=best + lines.o_bar,
+        inliers=inl,
+        distances=dist,
+        weights=w,
+        condition=condition,
         residual=float(np.sqrt((wi * dist**2).sum() / max(wi.sum(), 1e-300))),
         inlier_fraction=float(wi.sum() / max(w0.sum(), 1e-300)),
-    )  # fmt: skip
+    )
 
 
 def pixel_bearings(pixels, K) -> np.ndarray:
@@ -290,8 +306,16 @@ class RotationSolution(NamedTuple):
     num_inliers: int
 
 
-def robust_rotation(bearings_cam, dirs_world, weights=None, *, threshold_deg: float = 2.0, hypotheses: int = 256,
-                    refine_iters: int = 5, generator: Optional[np.random.Generator] = None) -> RotationSolution:  # fmt: skip
+def robust_rotation(
+    bearings_cam,
+    dirs_world,
+    weights=None,
+    *,
+    threshold_deg: float = 2.0,
+    hypotheses: int = 256,
+    refine_iters: int = 5,
+    generator: np.random.Generator | None = None,
+) -> RotationSolution:
     """RANSAC + weighted Kabsch for `R_c2w` with `dirs_world_i ~ R_c2w bearings_cam_i`.
 
     Minimal sets are pairs of correspondences (drawn with probability ~ weights), solved in one
@@ -337,10 +361,13 @@ def robust_rotation(bearings_cam, dirs_world, weights=None, *, threshold_deg: fl
     res = angular_residuals(R, b, t)
     wi = w * inl
     return RotationSolution(
-        rotation=R, inliers=inl, residuals_deg=np.degrees(res),
+        rotation=R,
+        inliers=inl,
+        residuals_deg=np.degrees(res),
         residual_deg=math.degrees(math.sqrt(float((wi * res**2).sum() / wi.sum()))),
-        inlier_fraction=float(wi.sum() / w.sum()), num_inliers=int(inl.sum()),
-    )  # fmt: skip
+        inlier_fraction=float(wi.sum() / w.sum()),
+        num_inliers=int(inl.sum()),
+    )
 
 
 def rotation_from_correspondences(centre, points, pixels, K, weights=None, **kwargs) -> RotationSolution:

@@ -33,8 +33,9 @@ class EffNetGeM(GlobalDescriptor):
     name = "effnet_gem"
     dim = 1280
 
-    def __init__(self, weights: Path | None = None, device: str = "cpu", image_size: tuple[int, int] = (240, 320),
-                 p: float = 3.0):  # fmt: skip
+    def __init__(
+        self, weights: Path | None = None, device: str = "cpu", image_size: tuple[int, int] = (240, 320), p: float = 3.0
+    ):
         from efficientnet_lite_pytorch import EfficientNet
 
         self.image_size, self.p, self.device = image_size, p, device

@@ -36,8 +36,14 @@ def log_gabor_bank(h: int, w: int, scales: int, orientations: int) -> np.ndarray
 class Gist(GlobalDescriptor):
     name = "gist"
 
-    def __init__(self, image_size: tuple[int, int] = (96, 128), scales: int = 4, orientations: int = 8,
-                 grid: int = 4, pad: int = 16):  # fmt: skip
+    def __init__(
+        self,
+        image_size: tuple[int, int] = (96, 128),
+        scales: int = 4,
+        orientations: int = 8,
+        grid: int = 4,
+        pad: int = 16,
+    ):
         if image_size[0] % grid or image_size[1] % grid:
             raise ValueError(f"image size {image_size} is not divisible by the {grid}x{grid} grid")
         self.image_size, self.grid, self.pad = image_size, grid, pad
@@ -53,7 +59,7 @@ class Gist(GlobalDescriptor):
 
     def _normalise_contrast(self, grey: np.ndarray) -> np.ndarray:
         """[B, h, w] padded log-intensity → zero local mean, unit local contrast (lighting-robust)."""
-        smooth = lambda x: np.real(np.fft.ifft2(np.fft.fft2(x) * self.lowpass))  # noqa: E731
+        smooth = lambda x: np.real(np.fft.ifft2(np.fft.fft2(x) * self.lowpass))
         high = grey - smooth(grey)
         return high / (0.2 + np.sqrt(np.abs(smooth(high**2))))
 

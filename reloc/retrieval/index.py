@@ -62,8 +62,10 @@ def build_faiss_index(descriptors: np.ndarray, config: IndexConfig) -> faiss.Ind
                 f"{config.kind} with nlist={config.nlist} needs at least that many frames, the map has {n}"
             )
         if config.kind == "ivfpq" and (d % config.pq_m or n < 256):
-            raise ValueError(f"ivfpq needs pq_m ({config.pq_m}) to divide the dimension {d} and >= 256 frames "
-                             f"to train its 8-bit codebooks (the map has {n})")  # fmt: skip
+            raise ValueError(
+                f"ivfpq needs pq_m ({config.pq_m}) to divide the dimension {d} and >= 256 frames "
+                f"to train its 8-bit codebooks (the map has {n})"
+            )
         quantizer = faiss.IndexFlatIP(d)  # the IVF wrapper keeps a reference to it
         if config.kind == "ivf":
             index = faiss.IndexIVFFlat(quantizer, d, config.nlist, faiss.METRIC_INNER_PRODUCT)
@@ -99,8 +101,10 @@ class FrameIndex:
         folder = Path(folder)
         missing = [name for name in (INDEX_FILE, IDS_FILE, META_FILE) if not (folder / name).is_file()]
         if missing:
-            raise IndexFormatError(f"{folder}: not a retrieval index (missing {', '.join(missing)}); "
-                                   "build one with reloc-index --map MAP --descriptor NAME")  # fmt: skip
+            raise IndexFormatError(
+                f"{folder}: not a retrieval index (missing {', '.join(missing)}); "
+                "build one with reloc-index --map MAP --descriptor NAME"
+            )
         try:
             ids = [FrameId(**i) for i in json.loads((folder / IDS_FILE).read_text())]
             meta = json.loads((folder / META_FILE).read_text())
@@ -134,8 +138,11 @@ class FrameIndex:
             if len(found) >= top_submaps or k >= self.index.ntotal:
                 break
             k *= 4
-        frames = [{"rank": r + 1, "submap": self.ids[i].submap, "frame": self.ids[i].frame, "score": float(s)}
-                  for r, (s, i) in enumerate(zip(scores[0][:top_frames], idx[0][:top_frames])) if i >= 0]  # fmt: skip
+        frames = [
+            {"rank": r + 1, "submap": self.ids[i].submap, "frame": self.ids[i].frame, "score": float(s)}
+            for r, (s, i) in enumerate(zip(scores[0][:top_frames], idx[0][:top_frames], strict=True))
+            if i >= 0
+        ]
         return found, frames
 
 
@@ -143,7 +150,7 @@ def collapse_to_submaps(scores: np.ndarray, idx: np.ndarray, ids: list[FrameId],
     """Frames ranked best first (scores [k], faiss ids [k]) → the first `top_submaps` distinct
     submaps in that order, each with its best frame's score and rank."""
     best: dict[str, Candidate] = {}
-    for r, (s, i) in enumerate(zip(scores, idx)):
+    for r, (s, i) in enumerate(zip(scores, idx, strict=True)):
         if i < 0 or ids[i].submap in best:
             continue
         best[ids[i].submap] = Candidate(len(best) + 1, ids[i].submap, float(s), ids[i].frame, r + 1)

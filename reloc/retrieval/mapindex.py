@@ -11,10 +11,10 @@ import faiss
 import torch
 from rich.progress import Progress
 
-from splatmap.submap import load_submap
-from splatmap.mapdata import load_map
 from reloc.retrieval.descriptors import GlobalDescriptor
 from reloc.retrieval.index import FrameId, FrameIndex, IndexConfig
+from splatmap.mapdata import load_map
+from splatmap.submap import load_submap
 
 
 def default_index_dir(map_root: Path, descriptor: str) -> Path:
@@ -32,21 +32,27 @@ def map_keyframes(map_root: Path) -> tuple[list[FrameId], list[Path]]:
     return ids, paths
 
 
-def index_map(map_root: Path, descriptor: GlobalDescriptor, config: IndexConfig = IndexConfig(),
-              batch_size: int = 16) -> FrameIndex:  # fmt: skip
+def index_map(
+    map_root: Path, descriptor: GlobalDescriptor, config: IndexConfig = IndexConfig(), batch_size: int = 16
+) -> FrameIndex:
     """Describe all keyframes of the map at `map_root` and index them; meta records how."""
     ids, paths = map_keyframes(map_root)
     start = time.perf_counter()
     with Progress() as progress:
         descriptors = descriptor.describe(paths, batch_size, progress)
     describe_s = time.perf_counter() - start
-    index = FrameIndex.build(descriptors, ids, config, {
-        **descriptor.settings(),
-        "map": str(Path(map_root).resolve()),
-        "submaps": len({i.submap for i in ids}),
-        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "describe_seconds": round(describe_s, 3),
-        "versions": {"faiss": faiss.__version__, "torch": torch.__version__, "python": platform.python_version()},
-    })  # fmt: skip
+    index = FrameIndex.build(
+        descriptors,
+        ids,
+        config,
+        {
+            **descriptor.settings(),
+            "map": str(Path(map_root).resolve()),
+            "submaps": len({i.submap for i in ids}),
+            "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "describe_seconds": round(describe_s, 3),
+            "versions": {"faiss": faiss.__version__, "torch": torch.__version__, "python": platform.python_version()},
+        },
+    )
     index.meta["build_seconds"] = round(time.perf_counter() - start, 3)
     return index

@@ -32,19 +32,31 @@ def summarise(results: list[dict], submaps: int, ks: tuple[int, ...] = (1, 5)) -
     recall@k, per-revisit recall, hard-negative scores, time per query."""
     positives = [r for r in results if r["relevant_submaps"]]
     negatives = [r for r in results if not r["relevant_submaps"]]
-    top1 = lambda rs: [r["candidates"][0]["score"] for r in rs if r["candidates"]]  # noqa: E731
+    top1 = lambda rs: [r["candidates"][0]["score"] for r in rs if r["candidates"]]
     summary = {f"recall@{k}": _recall(positives, k) for k in ks}
-    summary.update({f"chance_recall@{k}": float(np.mean([chance_recall(len(r["relevant_submaps"]), submaps, k)
-                                                          for r in positives])) if positives else None
-                    for k in ks})  # fmt: skip
-    summary.update({
-        "recall_note": RECALL_NOTE,
-        "query_count": len(results), "positive_count": len(positives),
-        "by_revisit": {kind: {"positives": len(rs), **{f"recall@{k}": _recall(rs, k) for k in ks}}
-                       for kind in sorted({r["revisit"] for r in positives})
-                       for rs in [[r for r in positives if r["revisit"] == kind]]},
-        "hard_negatives": {"count": len(negatives), "top1_score": _stats(top1(negatives))},
-        "positives_top1_score": _stats(top1(positives)),
-        "ms_per_query": _stats([r["ms"] for r in results]),
-    })  # fmt: skip
+    summary.update(
+        {
+            f"chance_recall@{k}": float(
+                np.mean([chance_recall(len(r["relevant_submaps"]), submaps, k) for r in positives])
+            )
+            if positives
+            else None
+            for k in ks
+        }
+    )
+    summary.update(
+        {
+            "recall_note": RECALL_NOTE,
+            "query_count": len(results),
+            "positive_count": len(positives),
+            "by_revisit": {
+                kind: {"positives": len(rs), **{f"recall@{k}": _recall(rs, k) for k in ks}}
+                for kind in sorted({r["revisit"] for r in positives})
+                for rs in [[r for r in positives if r["revisit"] == kind]]
+            },
+            "hard_negatives": {"count": len(negatives), "top1_score": _stats(top1(negatives))},
+            "positives_top1_score": _stats(top1(positives)),
+            "ms_per_query": _stats([r["ms"] for r in results]),
+        }
+    )
     return summary

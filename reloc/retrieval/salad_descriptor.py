@@ -25,8 +25,9 @@ SALAD_HINT = (
 
 def find_salad_weights(explicit: Path | None = None) -> Path:
     """Where `dino_salad.ckpt` is; raises MissingWeightsError listing the places looked."""
-    return find_weights(SALAD_FILE, "The SALAD descriptor (DINOv2 ViT-B/14 + SALAD, 8448-d)", explicit, SALAD_ENV,
-                        SALAD_HINT)  # fmt: skip
+    return find_weights(
+        SALAD_FILE, "The SALAD descriptor (DINOv2 ViT-B/14 + SALAD, 8448-d)", explicit, SALAD_ENV, SALAD_HINT
+    )
 
 
 def load_salad(path: Path) -> Salad:

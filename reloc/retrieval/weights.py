@@ -55,8 +55,9 @@ def find_weights(filename: str, what: str, explicit: Path | None, env_var: str, 
         return cached
     looked.append(f"torch hub cache: {cached} (missing)")
     places = "\n".join(f"  - {line}" for line in looked)
-    raise MissingWeightsError(f"{what} needs the weights file '{filename}', which is never downloaded. "
-                              f"Looked in:\n{places}\n{hint}")  # fmt: skip
+    raise MissingWeightsError(
+        f"{what} needs the weights file '{filename}', which is never downloaded. Looked in:\n{places}\n{hint}"
+    )
 
 
 def sha256(path: Path) -> str:
@@ -88,10 +89,15 @@ def load_into(model: torch.nn.Module, state: dict[str, torch.Tensor], path: Path
     own = model.state_dict()
     missing = sorted(set(own) - set(state))
     unexpected = sorted(set(state) - set(own))
-    shapes = [f"{k}: file {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
-              for k in own if k in state and state[k].shape != own[k].shape]  # fmt: skip
+    shapes = [
+        f"{k}: file {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
+        for k in own
+        if k in state and state[k].shape != own[k].shape
+    ]
     if missing or unexpected or shapes:
-        show = lambda keys: ", ".join(keys[:8]) + (f" … ({len(keys)} in all)" if len(keys) > 8 else "")  # noqa: E731
-        raise WeightsFormatError(f"{path}: does not match the model: missing [{show(missing)}], "
-                                 f"unexpected [{show(unexpected)}], shape mismatches [{show(shapes)}]")  # fmt: skip
+        show = lambda keys: ", ".join(keys[:8]) + (f" … ({len(keys)} in all)" if len(keys) > 8 else "")
+        raise WeightsFormatError(
+            f"{path}: does not match the model: missing [{show(missing)}], "
+            f"unexpected [{show(unexpected)}], shape mismatches [{show(shapes)}]"
+        )
     model.load_state_dict(state)

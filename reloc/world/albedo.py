@@ -93,17 +93,25 @@ class Albedo:
     def __call__(self, x: np.ndarray, y: np.ndarray, footprint: np.ndarray) -> np.ndarray:
         cfg = self.cfg
         n = self.low.shape
-        low = ndimage.map_coordinates(self.low, [(y / cfg.low_tile) * n[0] % n[0], (x / cfg.low_tile) * n[1] % n[1]],
-                                      order=1, mode="grid-wrap")  # fmt: skip
+        low = ndimage.map_coordinates(
+            self.low, [(y / cfg.low_tile) * n[0] % n[0], (x / cfg.low_tile) * n[1] % n[1]], order=1, mode="grid-wrap"
+        )
         log_a = cfg.low_contrast * low + cfg.mid_contrast * self.mid(x, y, footprint)
         log_a = log_a + cfg.gravel_contrast * self.high(x, y, footprint)
         return np.clip(cfg.mean_albedo * np.exp(log_a), *cfg.albedo_clip)
 
     def sources(self) -> dict:
-        return {"low_frequency": self.low_source, "low_tile_m": self.cfg.low_tile,
-                "mid_frequency": "scikit-image data.moon() (lunar surface close-up, 512x512)",
-                "mid_tile_m": self.cfg.mid_tile,
-                "high_frequency": "scikit-image data.gravel() (CC0 Textures Gravel04, 512x512)",
-                "gravel_tile_m": self.cfg.gravel_tile, "mean_albedo": self.cfg.mean_albedo,
-                "log_contrast": {"low": self.cfg.low_contrast, "mid": self.cfg.mid_contrast,
-                                 "high": self.cfg.gravel_contrast}}  # fmt: skip
+        return {
+            "low_frequency": self.low_source,
+            "low_tile_m": self.cfg.low_tile,
+            "mid_frequency": "scikit-image data.moon() (lunar surface close-up, 512x512)",
+            "mid_tile_m": self.cfg.mid_tile,
+            "high_frequency": "scikit-image data.gravel() (CC0 Textures Gravel04, 512x512)",
+            "gravel_tile_m": self.cfg.gravel_tile,
+            "mean_albedo": self.cfg.mean_albedo,
+            "log_contrast": {
+                "low": self.cfg.low_contrast,
+                "mid": self.cfg.mid_contrast,
+                "high": self.cfg.gravel_contrast,
+            },
+        }

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from splatmap.camera import yaw_pitch_roll_matrix
 from reloc.world.terrain import HeightField
+from splatmap.camera import yaw_pitch_roll_matrix
 
 
 @dataclass(frozen=True)
@@ -60,7 +60,11 @@ def place_boulders(
     )
     radii = np.stack([diam / 2, diam / 2 * squash, height / 2], -1)
     local = base_v[None] * jitter[..., None] * radii[:, None, :]
-    rots = np.stack([yaw_pitch_roll_matrix(a, b, c) for a, b, c in zip(yaw, tilt_x, tilt_y)]) if len(xy) else np.zeros((0, 3, 3))
+    rots = (
+        np.stack([yaw_pitch_roll_matrix(a, b, c) for a, b, c in zip(yaw, tilt_x, tilt_y, strict=True)])
+        if len(xy)
+        else np.zeros((0, 3, 3))
+    )
     ground = terrain.height_at(xy[:, 0], xy[:, 1])
     centre = np.concatenate([xy, (ground + height / 2 * (1 - 2 * cfg.sink))[:, None]], -1)
     verts = np.einsum("bij,bvj->bvi", rots, local) + centre[:, None, :]

@@ -15,8 +15,6 @@ from pathlib import Path
 import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-from splatmap.submap import Intrinsics
-from splatmap.camera import c2w_gl_from_cv, invert_rigid, rigid, yaw_pitch_roll_matrix
 from reloc.world.albedo import Albedo
 from reloc.world.boulders import place_boulders
 from reloc.world.config import WorldConfig, to_dict
@@ -27,9 +25,13 @@ from reloc.world.render import TerrainScene, render_camera
 from reloc.world.terrain import HeightField, load_dem, resample_crop, synthetic_detail
 from reloc.world.trajectory import Pass, RoverPoses, keyframe_indices, mapping_path, revisit_passes, spaced_indices
 from reloc.world.writer import write_frame, write_json, write_keyframe_timestamps, write_submap
+from splatmap.camera import c2w_gl_from_cv, invert_rigid, rigid, yaw_pitch_roll_matrix
+from splatmap.submap import Intrinsics
 
-SUBMAP_FRAME = ("submap frame: metres, origin on the ground under the rover at the submap's first keyframe, "
-                "x along that keyframe's heading, z up; transform_matrix = camera-to-submap, OpenGL camera axes")  # fmt: skip
+SUBMAP_FRAME = (
+    "submap frame: metres, origin on the ground under the rover at the submap's first keyframe, "
+    "x along that keyframe's heading, z up; transform_matrix = camera-to-submap, OpenGL camera axes"
+)
 WORLD_FRAME = "world frame: metres, x east, y north, z up (the terrain crop's south-west corner at the origin)"
 
 
@@ -49,16 +51,25 @@ def _progress() -> Progress:
 
 def _check_inside(terrain: HeightField, xy: np.ndarray, what: str, margin: float = 5.0) -> None:
     x0, x1, y0, y1 = terrain.extent
-    if xy[:, 0].min() < x0 + margin or xy[:, 0].max() > x1 - margin or xy[:, 1].min() < y0 + margin or xy[:, 1].max() > y1 - margin:
-        raise ValueError(f"the {what} leaves the terrain crop (x {x0:.0f}..{x1:.0f}, y {y0:.0f}..{y1:.0f} m): "
-                         f"it spans x {xy[:, 0].min():.0f}..{xy[:, 0].max():.0f}, y {xy[:, 1].min():.0f}.."
-                         f"{xy[:, 1].max():.0f}; change --path.* or --crop")  # fmt: skip
+    if (
+        xy[:, 0].min() < x0 + margin
+        or xy[:, 0].max() > x1 - margin
+        or xy[:, 1].min() < y0 + margin
+        or xy[:, 1].max() > y1 - margin
+    ):
+        raise ValueError(
+            f"the {what} leaves the terrain crop (x {x0:.0f}..{x1:.0f}, y {y0:.0f}..{y1:.0f} m): "
+            f"it spans x {xy[:, 0].min():.0f}..{xy[:, 0].max():.0f}, y {xy[:, 1].min():.0f}.."
+            f"{xy[:, 1].max():.0f}; change --path.* or --crop"
+        )
 
 
 def world_rngs(cfg: WorldConfig) -> dict[str, np.random.Generator]:
     """Independent random streams of a world, all derived from `cfg.seed`."""
     names = ("detail", "rover", "revisit", "lidar", "image", "boulders")
-    return dict(zip(names, (np.random.default_rng(s) for s in np.random.SeedSequence(cfg.seed).spawn(len(names)))))
+    return dict(
+        zip(names, (np.random.default_rng(s) for s in np.random.SeedSequence(cfg.seed).spawn(len(names))), strict=True)
+    )
 
 
 def build_terrain(cfg: WorldConfig, rng: np.random.Generator):
@@ -111,7 +122,7 @@ def generate_world(cfg: WorldConfig, out: Path, preset: str | None = None) -> di
     q_samples = []  # (pass, sample index, camera-to-world OpenCV)
     for p in passes:
         idx = spaced_indices(p, cfg.revisits.query_spacing)
-        q_samples += [(p, int(i), c2w) for i, c2w in zip(idx, rover.poses_at(p, idx))]
+        q_samples += [(p, int(i), c2w) for i, c2w in zip(idx, rover.poses_at(p, idx), strict=True)]
     lap("trajectory")
 
     driven = np.concatenate([mapping.xy] + [p.xy for p in passes])
@@ -138,28 +149,56 @@ def generate_world(cfg: WorldConfig, out: Path, preset: str | None = None) -> di
             for k, m in enumerate(members):
                 i = kf_idx[m]
                 stem = f"kf_{k:04d}"
-                image, depth = render_camera(scene, albedo, cfg.sun, cfg.camera, kf_c2w[m], K, intr.width, intr.height,
-                                             np.random.default_rng([image_seed, 0, int(i)]))  # fmt: skip
+                image, depth = render_camera(
+                    scene,
+                    albedo,
+                    cfg.sun,
+                    cfg.camera,
+                    kf_c2w[m],
+                    K,
+                    intr.width,
+                    intr.height,
+                    np.random.default_rng([image_seed, 0, int(i)]),
+                )
                 img_rel, depth_rel = write_frame(root, stem, image, depth)
                 t = mapping.t0 + s_map[i] / cfg.rover.speed
-                frames.append({"file_path": img_rel, "transform_matrix": c2w_gl_from_cv(T_submap_world @ kf_c2w[m]).tolist(),
-                               "gt_depth_file_path": depth_rel, "timestamp": round(float(t), 4)})  # fmt: skip
+                frames.append(
+                    {
+                        "file_path": img_rel,
+                        "transform_matrix": c2w_gl_from_cv(T_submap_world @ kf_c2w[m]).tolist(),
+                        "gt_depth_file_path": depth_rel,
+                        "timestamp": round(float(t), 4),
+                    }
+                )
                 viewpoints.append(Viewpoint(name, stem, kf_c2w[m], K, intr.width, intr.height))
                 kf_rows.append((t, sid, k))
                 progress.advance(task)
             # LiDAR scans driven while this submap's keyframes were taken, aggregated in its frame.
-            s_lo, s_hi = s_map[first] - 0.5 * cfg.rover.keyframe_distance, s_map[kf_idx[members[-1]]] + 0.5 * cfg.rover.keyframe_distance
+            s_lo, s_hi = (
+                s_map[first] - 0.5 * cfg.rover.keyframe_distance,
+                s_map[kf_idx[members[-1]]] + 0.5 * cfg.rover.keyframe_distance,
+            )
             scans = [i for i in scan_idx if s_lo <= s_map[i] < s_hi]
-            pts = [scan(scene, rover.lidar_to_world(c2w), cfg.lidar, np.random.default_rng([lidar_seed, int(i)]))
-                   for i, c2w in zip(scans, rover.poses_at(mapping, np.asarray(scans)))]  # fmt: skip
+            pts = [
+                scan(scene, rover.lidar_to_world(c2w), cfg.lidar, np.random.default_rng([lidar_seed, int(i)]))
+                for i, c2w in zip(scans, rover.poses_at(mapping, np.asarray(scans)), strict=True)
+            ]
             cloud_world = voxel_downsample(np.concatenate(pts), cfg.lidar.voxel_m)
             cloud = cloud_world @ T_submap_world[:3, :3].T + T_submap_world[:3, 3]
             write_submap(root, intr, frames, cloud, SUBMAP_FRAME)
             kf_xy = np.array([f["transform_matrix"] for f in frames])[:, :2, 3]
-            submaps.append({"name": name, "path": name, "T_world_submap": T_world_submap.tolist(),
-                            "keyframes": len(members), "lidar_points": len(cloud), "lidar_scans": len(scans),
-                            "time_range": [frames[0]["timestamp"], frames[-1]["timestamp"]],
-                            "_box": submap_box(kf_xy, T_world_submap)})  # fmt: skip
+            submaps.append(
+                {
+                    "name": name,
+                    "path": name,
+                    "T_world_submap": T_world_submap.tolist(),
+                    "keyframes": len(members),
+                    "lidar_points": len(cloud),
+                    "lidar_scans": len(scans),
+                    "time_range": [frames[0]["timestamp"], frames[-1]["timestamp"]],
+                    "_box": submap_box(kf_xy, T_world_submap),
+                }
+            )
         lap("keyframes+lidar")
 
         # Queries on the revisit passes, with their ground-truth relevant submaps.
@@ -168,36 +207,74 @@ def generate_world(cfg: WorldConfig, out: Path, preset: str | None = None) -> di
         (out / "queries").mkdir(exist_ok=True)
         for p, i, c2w in q_samples:
             t = p.t0 + p.arclength[i] / cfg.rover.speed
-            image, depth = render_camera(scene, albedo, cfg.sun, cfg.camera, c2w, K, intr.width, intr.height,
-                                         np.random.default_rng([image_seed, 1, int(round(t * 1000))]))  # fmt: skip
+            image, depth = render_camera(
+                scene,
+                albedo,
+                cfg.sun,
+                cfg.camera,
+                c2w,
+                K,
+                intr.width,
+                intr.height,
+                np.random.default_rng([image_seed, 1, int(round(t * 1000))]),
+            )
             overlaps, covisible = relevance(scene, c2w, K, depth, viewpoints, *cfg.overlap_range)
             relevant = sorted((s for s, o in overlaps.items() if o >= cfg.overlap_min), key=lambda s: -overlaps[s])
             progress.advance(task)
             stem = f"img{t:.3f}"
             img_rel, depth_rel = write_frame(out / "queries", stem, image, depth)
-            queries.append({"name": stem, "file_path": f"queries/{img_rel}", "gt_depth_file_path": f"queries/{depth_rel}",
-                            **intr.to_json(), "transform_matrix": c2w_gl_from_cv(c2w).tolist(),
-                            "timestamp": round(float(t), 4), "revisit": p.kind, "pass": p.name,
-                            "relevant_submaps": relevant, "overlap": {s: round(o, 4) for s, o in sorted(overlaps.items())},
-                            "covisible_keyframes": [f"{s}/{k}" for s, k in covisible]})  # fmt: skip
+            queries.append(
+                {
+                    "name": stem,
+                    "file_path": f"queries/{img_rel}",
+                    "gt_depth_file_path": f"queries/{depth_rel}",
+                    **intr.to_json(),
+                    "transform_matrix": c2w_gl_from_cv(c2w).tolist(),
+                    "timestamp": round(float(t), 4),
+                    "revisit": p.kind,
+                    "pass": p.name,
+                    "relevant_submaps": relevant,
+                    "overlap": {s: round(o, 4) for s, o in sorted(overlaps.items())},
+                    "covisible_keyframes": [f"{s}/{k}" for s, k in covisible],
+                }
+            )
         lap("queries")
 
-    write_json(out / "map.json", {"frame": WORLD_FRAME, "submap_frame": SUBMAP_FRAME,
-                                  "submaps": [{k: v for k, v in s.items() if not k.startswith("_")} for s in submaps]})  # fmt: skip
-    write_json(out / "queries.json", {
-        "frame": WORLD_FRAME, "pose": "transform_matrix = camera-to-world, OpenGL camera axes (as transforms.json)",
-        "relevance": f"a submap is relevant when its keyframes saw >= {cfg.overlap_min} of the query's ground "
-                     f"{cfg.overlap_range[0]}-{cfg.overlap_range[1]} m away; covisible keyframes saw >= 0.5 of it "
-                     "with a view-angle difference <= 45 deg; queries relevant to no submap are hard negatives",
-        "queries": queries,
-    })  # fmt: skip
+    write_json(
+        out / "map.json",
+        {
+            "frame": WORLD_FRAME,
+            "submap_frame": SUBMAP_FRAME,
+            "submaps": [{k: v for k, v in s.items() if not k.startswith("_")} for s in submaps],
+        },
+    )
+    write_json(
+        out / "queries.json",
+        {
+            "frame": WORLD_FRAME,
+            "pose": "transform_matrix = camera-to-world, OpenGL camera axes (as transforms.json)",
+            "relevance": f"a submap is relevant when its keyframes saw >= {cfg.overlap_min} of the query's ground "
+            f"{cfg.overlap_range[0]}-{cfg.overlap_range[1]} m away; covisible keyframes saw >= 0.5 of it "
+            "with a view-angle difference <= 45 deg; queries relevant to no submap are hard negatives",
+            "queries": queries,
+        },
+    )
     write_keyframe_timestamps(out / "keyframe_timestamps.csv", kf_rows)
-    title = (f"{preset or 'custom'} world: {cfg.dem} DEM, {len(submaps)} submaps, {len(viewpoints)} keyframes, "
-             f"{len(queries)} queries, sun {cfg.sun.elevation_deg:.0f} deg elev / {cfg.sun.azimuth_deg:.0f} deg az")  # fmt: skip
-    plot_overview(out / "overview.png", terrain, mapping.xy, [(p.xy, p.kind) for p in passes],
-                  [(s["name"], s["_box"]) for s in submaps],
-                  [(np.asarray(q["transform_matrix"])[:2, 3], q["revisit"]) for q in queries], title,
-                  cfg.sun.azimuth_deg, cfg.sun.elevation_deg)  # fmt: skip
+    title = (
+        f"{preset or 'custom'} world: {cfg.dem} DEM, {len(submaps)} submaps, {len(viewpoints)} keyframes, "
+        f"{len(queries)} queries, sun {cfg.sun.elevation_deg:.0f} deg elev / {cfg.sun.azimuth_deg:.0f} deg az"
+    )
+    plot_overview(
+        out / "overview.png",
+        terrain,
+        mapping.xy,
+        [(p.xy, p.kind) for p in passes],
+        [(s["name"], s["_box"]) for s in submaps],
+        [(np.asarray(q["transform_matrix"])[:2, 3], q["revisit"]) for q in queries],
+        title,
+        cfg.sun.azimuth_deg,
+        cfg.sun.elevation_deg,
+    )
     lap("write+overview")
 
     kinds = {p.kind for p in passes}
@@ -206,20 +283,35 @@ def generate_world(cfg: WorldConfig, out: Path, preset: str | None = None) -> di
         "config": to_dict(cfg),
         "seeds": {"world": cfg.seed, "lidar": lidar_seed, "image": image_seed},
         "terrain": {
-            "real": {"dem": cfg.dem, "provenance": dem.provenance, "post_m": dem.post, "crop_m": list(cfg.crop),
-                     "resampled_to_m": cfg.grid, "share_mirrored_beyond_dem": round(mirrored, 4)},
-            "synthetic": {"roughness": "fBm by spectral synthesis", "craters": "simple bowls, N(>D) ∝ D^-2",
-                          "boulders": "jittered icosphere rock meshes, log-uniform diameters", **detail.counts,
-                          "boulders_placed": n_boulders},
+            "real": {
+                "dem": cfg.dem,
+                "provenance": dem.provenance,
+                "post_m": dem.post,
+                "crop_m": list(cfg.crop),
+                "resampled_to_m": cfg.grid,
+                "share_mirrored_beyond_dem": round(mirrored, 4),
+            },
+            "synthetic": {
+                "roughness": "fBm by spectral synthesis",
+                "craters": "simple bowls, N(>D) ∝ D^-2",
+                "boulders": "jittered icosphere rock meshes, log-uniform diameters",
+                **detail.counts,
+                "boulders_placed": n_boulders,
+            },
             "triangles": scene.n_triangles,
-        },  # fmt: skip
+        },
         "albedo": albedo.sources(),
         "sun_direction_world": [round(float(v), 6) for v in cfg.sun.direction()],
-        "counts": {"submaps": len(submaps), "keyframes": len(viewpoints), "queries": len(queries),
-                   "queries_by_revisit": {k: sum(q["revisit"] == k for q in queries) for k in sorted(kinds)},
-                   "queries_without_relevant_submap": {k: sum(q["revisit"] == k and not q["relevant_submaps"]
-                                                            for q in queries) for k in sorted(kinds)},
-                   "mapping_length_m": round(float(s_map[-1]), 2)},  # fmt: skip
+        "counts": {
+            "submaps": len(submaps),
+            "keyframes": len(viewpoints),
+            "queries": len(queries),
+            "queries_by_revisit": {k: sum(q["revisit"] == k for q in queries) for k in sorted(kinds)},
+            "queries_without_relevant_submap": {
+                k: sum(q["revisit"] == k and not q["relevant_submaps"] for q in queries) for k in sorted(kinds)
+            },
+            "mapping_length_m": round(float(s_map[-1]), 2),
+        },
         "timings_s": {**timings, "total": round(time.perf_counter() - t_start, 3)},
         "versions": _versions(),
     }

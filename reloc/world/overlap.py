@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from splatmap.camera import project_points
 from reloc.world.render import TerrainScene, pixel_rays
+from splatmap.camera import project_points
 
 
 @dataclass(frozen=True)

@@ -51,8 +51,15 @@ def plot_overview(
     aspect = (ylim[1] - ylim[0]) / (xlim[1] - xlim[0])
     fig, ax = plt.subplots(figsize=(9, min(max(9 * aspect, 3.0), 12) + 0.8), dpi=110)
     ax.imshow(shade, cmap="gray", origin="lower", extent=ext, vmin=0, vmax=1)
-    cs = ax.contour(np.linspace(ext[0], ext[1], z.shape[1]), np.linspace(ext[2], ext[3], z.shape[0]), z,
-                    levels=10, colors="white", linewidths=0.4, alpha=0.6)  # fmt: skip
+    cs = ax.contour(
+        np.linspace(ext[0], ext[1], z.shape[1]),
+        np.linspace(ext[2], ext[3], z.shape[0]),
+        z,
+        levels=10,
+        colors="white",
+        linewidths=0.4,
+        alpha=0.6,
+    )
     ax.clabel(cs, fontsize=6, fmt="%.0f m")
     for xy, kind in revisits:
         ax.plot(xy[:, 0], xy[:, 1], color=QUERY_COLOURS[kind], lw=0.7, alpha=0.6)

@@ -101,8 +101,9 @@ class TerrainScene:
         self.scene.add_triangles(o3d.core.Tensor(verts.astype(np.float32)), o3d.core.Tensor(tris.astype(np.uint32)))
         self.rock_id = None
         if rocks is not None and len(rocks[1]):
-            self.rock_id = self.scene.add_triangles(o3d.core.Tensor(rocks[0].astype(np.float32)),
-                                                    o3d.core.Tensor(rocks[1].astype(np.uint32)))  # fmt: skip
+            self.rock_id = self.scene.add_triangles(
+                o3d.core.Tensor(rocks[0].astype(np.float32)), o3d.core.Tensor(rocks[1].astype(np.uint32))
+            )
             self.n_triangles += len(rocks[1])
         gy_, gx_ = np.gradient(z, dx)
         normals = np.stack([-gx_, -gy_, np.ones_like(gx_)], -1)
@@ -112,7 +113,9 @@ class TerrainScene:
         """Ray parameter `t [M]` of the first hit (`origin + t * dir`), inf on a miss."""
         return self._cast(origins, dirs)["t_hit"].numpy()
 
-    def cast_shaded(self, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def cast_shaded(
+        self, origins: np.ndarray, dirs: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """`(t [M], hit [M] bool, normals [H, 3] at the hits, facing the ray, rock [H] bool)`:
         terrain hits take the smooth height-field normal, rock hits their face normal."""
         ans = self._cast(origins, dirs)
@@ -142,8 +145,9 @@ class TerrainScene:
         """Smooth surface normals `[M, 3]` (bilinear in the DEM gradient field)."""
         t = self.terrain
         coords = [(y - t.y0) / t.dx, (x - t.x0) / t.dx]
-        n = np.stack([ndimage.map_coordinates(self._normals[..., k], coords, order=1, mode="nearest")
-                      for k in range(3)], -1)  # fmt: skip
+        n = np.stack(
+            [ndimage.map_coordinates(self._normals[..., k], coords, order=1, mode="nearest") for k in range(3)], -1
+        )
         return n / np.linalg.norm(n, axis=-1, keepdims=True)
 
 

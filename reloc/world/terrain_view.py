@@ -6,16 +6,16 @@ is the world's exactly. Frames: world frame in metres, cameras `c2w_cv` in OpenC
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
-from splatmap.camera import c2w_cv_from_gl
 from reloc.world.albedo import Albedo
 from reloc.world.config import WorldConfig
 from reloc.world.generate import build_terrain, world_rngs
 from reloc.world.render import TerrainScene, render_camera
+from splatmap.camera import c2w_cv_from_gl
 
 TerrainRenderer = Callable[..., tuple[np.ndarray, np.ndarray]]
 """`(c2w_cv [4, 4], K [3, 3], width, height, seed=0) -> (rgb [H, W, 3] uint8, depth [H, W] float64)`:
@@ -31,15 +31,27 @@ def terrain_renderer(cfg: WorldConfig, centre_xy: np.ndarray, radius: float = 60
     albedo = Albedo(cfg.albedo)
 
     def render(c2w_cv: np.ndarray, K: np.ndarray, width: int, height: int, seed: int = 0):
-        gray, depth = render_camera(scene, albedo, cfg.sun, cfg.camera, np.asarray(c2w_cv, np.float64), K, width,
-                                    height, np.random.default_rng(seed))  # fmt: skip
+        gray, depth = render_camera(
+            scene,
+            albedo,
+            cfg.sun,
+            cfg.camera,
+            np.asarray(c2w_cv, np.float64),
+            K,
+            width,
+            height,
+            np.random.default_rng(seed),
+        )
         return np.repeat(gray[..., None], 3, -1), depth.astype(np.float64)
 
     return render
 
 
-def keyframe_in_world(world: Path, submap: int = 0, frame: int | None = None,
-                      ) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:  # fmt: skip
+def keyframe_in_world(
+    world: Path,
+    submap: int = 0,
+    frame: int | None = None,
+) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
     """`(c2w_cv [4, 4] camera-to-world, K [3, 3], (width, height))` of keyframe `frame` (default:
     the middle one) of the `submap`-th submap of a generated world."""
     entry = json.loads((Path(world) / "map.json").read_text())["submaps"][submap]

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from splatmap.camera import R_BODY_CAM_CV, rigid, yaw_pitch_roll_matrix
 from reloc.world.terrain import HeightField
+from splatmap.camera import R_BODY_CAM_CV, rigid, yaw_pitch_roll_matrix
 
 
 @dataclass(frozen=True)
@@ -158,18 +158,29 @@ class RoverPoses:
         # Wheels and suspension average the ground: the body follows the terrain low-passed
         # over `suspension_m`, not every bump under a wheel.
         sigma = cfg.suspension_m / terrain.dx
-        self.terrain = HeightField(ndimage.gaussian_filter(terrain.z, sigma, mode="nearest"), terrain.dx, terrain.x0, terrain.y0)
+        self.terrain = HeightField(
+            ndimage.gaussian_filter(terrain.z, sigma, mode="nearest"), terrain.dx, terrain.x0, terrain.y0
+        )
         self.cfg = cfg
         # Smooth attitude wobble: a few sinusoids over arc length with seeded phases.
-        self._wobble = [(rng.uniform(5.0, 30.0), rng.uniform(0, 2 * np.pi), rng.uniform(0, 2 * np.pi)) for _ in range(3)]
+        self._wobble = [
+            (rng.uniform(5.0, 30.0), rng.uniform(0, 2 * np.pi), rng.uniform(0, 2 * np.pi)) for _ in range(3)
+        ]
 
     def body_to_world(self, xy: np.ndarray, heading: float, s: float) -> np.ndarray:
         """4x4 rover body pose at ground point `xy`: yaw = heading, pitch/roll from the terrain under the wheels."""
         cfg, h = self.cfg, self.terrain.height_at
         f = np.array([np.cos(heading), np.sin(heading)])
         left = np.array([-f[1], f[0]])
-        pts = np.stack([xy + f * cfg.wheelbase / 2, xy - f * cfg.wheelbase / 2,
-                        xy + left * cfg.track / 2, xy - left * cfg.track / 2, xy])  # fmt: skip
+        pts = np.stack(
+            [
+                xy + f * cfg.wheelbase / 2,
+                xy - f * cfg.wheelbase / 2,
+                xy + left * cfg.track / 2,
+                xy - left * cfg.track / 2,
+                xy,
+            ]
+        )
         z = h(pts[:, 0], pts[:, 1])
         pitch = np.arctan2(z[1] - z[0], cfg.wheelbase)  # positive: nose down
         roll = np.arctan2(z[2] - z[3], cfg.track)
@@ -180,8 +191,10 @@ class RoverPoses:
 
     def camera_to_world_cv(self, body_to_world: np.ndarray) -> np.ndarray:
         """Camera pose (OpenCV axes) on its mast, pitched down by `camera_pitch_deg`."""
-        cam_in_body = rigid(yaw_pitch_roll_matrix(0.0, np.radians(self.cfg.camera_pitch_deg), 0.0) @ R_BODY_CAM_CV,
-                            np.array([0.3, 0.0, self.cfg.camera_height]))  # fmt: skip
+        cam_in_body = rigid(
+            yaw_pitch_roll_matrix(0.0, np.radians(self.cfg.camera_pitch_deg), 0.0) @ R_BODY_CAM_CV,
+            np.array([0.3, 0.0, self.cfg.camera_height]),
+        )
         return body_to_world @ cam_in_body
 
     def lidar_to_world(self, camera_to_world_cv: np.ndarray) -> np.ndarray:

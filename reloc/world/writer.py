@@ -12,7 +12,6 @@ from PIL import Image
 from splatmap.ply import write_points_ply
 from splatmap.submap import TRANSFORMS, Intrinsics
 
-
 _NUMERIC_LIST = re.compile(r"\[\s+([-+0-9.eE,\s]+?)\s+\]")
 
 
@@ -39,8 +38,13 @@ def write_submap(root: Path, intr: Intrinsics, frames: list[dict], lidar_xyz: np
     in OpenGL axes, gt_depth_file_path, timestamp) and the aggregated `lidar.ply` in the submap frame."""
     root.mkdir(parents=True, exist_ok=True)
     write_points_ply(root / "lidar.ply", lidar_xyz)
-    meta = {"camera_model": "PINHOLE", **intr.to_json(), "ply_file_path": "lidar.ply", "frame": description,
-            "frames": frames}  # fmt: skip
+    meta = {
+        "camera_model": "PINHOLE",
+        **intr.to_json(),
+        "ply_file_path": "lidar.ply",
+        "frame": description,
+        "frames": frames,
+    }
     write_json(root / TRANSFORMS, meta)
 
 

@@ -44,15 +44,28 @@ def undecided_pixels(scene: dict, mode: str) -> tuple[torch.Tensor, torch.Tensor
     with torch.no_grad():
         width, height = scene["width"], scene["height"]
         proj = project_gaussians(
-            scene["means"], scene["quats"], scene["scales"], scene["viewmats"], scene["Ks"], width, height,
+            scene["means"],
+            scene["quats"],
+            scene["scales"],
+            scene["viewmats"],
+            scene["Ks"],
+            width,
+            height,
             calc_compensations=mode == "antialiased",
         )
         compensations = proj.compensations if proj.compensations is not None else 1.0
         opac = (scene["opacities"][None] * compensations).reshape(-1)
         camera = torch.zeros(len(opac), dtype=torch.long, device=opac.device)
         pairs = _enumerate_pairs(
-            proj.means2d.reshape(-1, 2), proj.conics.reshape(-1, 3), opac * (1 + CUT_MARGIN),
-            proj.depths.reshape(-1), proj.radii.reshape(-1), camera, width, height, 16,
+            proj.means2d.reshape(-1, 2),
+            proj.conics.reshape(-1, 3),
+            opac * (1 + CUT_MARGIN),
+            proj.depths.reshape(-1),
+            proj.radii.reshape(-1),
+            camera,
+            width,
+            height,
+            16,
         )
         alpha = opac[pairs.gid] * pairs.gauss
         masks = []
@@ -149,9 +162,19 @@ def test_dispatch_sh_colours_match_gsplats(case):
     for name, render in (("native", gsplat.rasterization), ("dispatch", rasterization)):
         params = {k: scene[k].clone().requires_grad_(True) for k in RASTER_INPUTS}
         out, alpha, _ = render(
-            params["means"], params["quats"], params["scales"], params["opacities"], params["colors"],
-            scene["viewmats"], scene["Ks"], scene["width"], scene["height"], sh_degree=scene["sh_degree"],
-            render_mode="RGB+ED", packed=False, rasterize_mode=case["mode"],
+            params["means"],
+            params["quats"],
+            params["scales"],
+            params["opacities"],
+            params["colors"],
+            scene["viewmats"],
+            scene["Ks"],
+            scene["width"],
+            scene["height"],
+            sh_degree=scene["sh_degree"],
+            render_mode="RGB+ED",
+            packed=False,
+            rasterize_mode=case["mode"],
         )
         (torch.cat([out, alpha], -1) * weights).sum().backward()
         outs[name], grads[name] = out.detach(), {k: params[k].grad for k in RASTER_INPUTS}
