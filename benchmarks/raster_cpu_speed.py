@@ -16,7 +16,7 @@ import torch
 from rich.console import Console
 from rich.table import Table
 
-from benchmarks.scenes import random_scene
+from benchmarks.scenes import RASTER_INPUTS, random_scene
 from regsplatfacto.raster import rasterization_torch
 
 SIZES = [(5_000, 64, 48), (20_000, 128, 96), (100_000, 320, 240)]
@@ -28,24 +28,14 @@ SCENES = {"reference": (0.3, 1.2), "dense": (0.5, 6.0)}
 
 def time_case(scene_name: str, n: int, width: int, height: int, repeats: int) -> dict:
     scene = random_scene(n, width, height, footprint_px=SCENES[scene_name])
-    params = {k: scene[k].clone().requires_grad_(True) for k in ("means", "quats", "scales", "opacities", "colors")}
+    params = {k: scene[k].clone().requires_grad_(True) for k in RASTER_INPUTS}
+
+    def render(**options):
+        args = (*(params[k] for k in RASTER_INPUTS), scene["viewmats"], scene["Ks"], width, height)
+        return rasterization_torch(*args, sh_degree=scene["sh_degree"], packed=False, **options)
 
     def step():
-        out, alpha, meta = rasterization_torch(
-            params["means"],
-            params["quats"],
-            params["scales"],
-            params["opacities"],
-            params["colors"],
-            scene["viewmats"],
-            scene["Ks"],
-            width,
-            height,
-            sh_degree=scene["sh_degree"],
-            render_mode="RGB+ED",
-            packed=False,
-            absgrad=True,
-        )
+        out, alpha, meta = render(render_mode="RGB+ED", absgrad=True)
         meta["means2d"].retain_grad()
         (out.square().mean() + alpha.mean()).backward()
         return out
@@ -55,40 +45,14 @@ def time_case(scene_name: str, n: int, width: int, height: int, repeats: int) ->
     fwd, total = [], []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        out = rasterization_torch(
-            params["means"],
-            params["quats"],
-            params["scales"],
-            params["opacities"],
-            params["colors"],
-            scene["viewmats"],
-            scene["Ks"],
-            width,
-            height,
-            sh_degree=scene["sh_degree"],
-            render_mode="RGB+ED",
-            packed=False,
-            absgrad=True,
-        )[0]
+        out = render(render_mode="RGB+ED", absgrad=True)[0]
         t1 = time.perf_counter()
         (out.square().mean()).backward()
         t2 = time.perf_counter()
         fwd.append(t1 - t0)
         total.append(t2 - t0)
     with torch.no_grad():
-        _, alpha, meta = rasterization_torch(
-            params["means"],
-            params["quats"],
-            params["scales"],
-            params["opacities"],
-            params["colors"],
-            scene["viewmats"],
-            scene["Ks"],
-            width,
-            height,
-            sh_degree=scene["sh_degree"],
-            packed=False,
-        )
+        _, alpha, meta = render()
     square_pairs = int(((2 * meta["radii"].float()) ** 2).sum())
     return {
         "scene": scene_name,

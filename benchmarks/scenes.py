@@ -74,11 +74,7 @@ def render_scene(scene: dict, params: dict, backend: str, mode: str, absgrad: bo
     from regsplatfacto.raster import rasterization
 
     out, alpha, meta = rasterization(
-        params["means"],
-        params["quats"],
-        params["scales"],
-        params["opacities"],
-        params["colors"],
+        *(params[k] for k in RASTER_INPUTS),
         scene["viewmats"],
         scene["Ks"],
         scene["width"],

@@ -162,11 +162,7 @@ def test_dispatch_sh_colours_match_gsplats(case):
     for name, render in (("native", gsplat.rasterization), ("dispatch", rasterization)):
         params = {k: scene[k].clone().requires_grad_(True) for k in RASTER_INPUTS}
         out, alpha, _ = render(
-            params["means"],
-            params["quats"],
-            params["scales"],
-            params["opacities"],
-            params["colors"],
+            *(params[k] for k in RASTER_INPUTS),
             scene["viewmats"],
             scene["Ks"],
             scene["width"],
