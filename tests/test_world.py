@@ -138,7 +138,7 @@ def test_repeat_pass_follows_the_mapping_pass_sideways():
     )
     passes = revisit_passes(mapping, cfg.revisits, np.random.default_rng(3))
     assert [p.name for p in passes] == [p.name for p in base] + ["repeat"]
-    for a, b in zip(base, passes, strict=True):
+    for a, b in zip(base, passes[:-1], strict=True):
         np.testing.assert_array_equal(a.xy, b.xy)
         assert a.t0 == b.t0
     rep = passes[-1]
