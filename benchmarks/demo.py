@@ -48,11 +48,19 @@ def _records(text: str) -> dict:
     return {(r["variant"], r["method"], r["query"]): untimed(r) for r in rows}
 
 
+def _by_run(recon: dict) -> dict:
+    """reloc-recon's results keyed by (submap, method) instead of the run's config path (whose
+    folder is the run's start time)."""
+    return {Path(path).parts[-4:-2]: metrics for path, metrics in recon.items()}
+
+
 def compare(out: Path, baseline: Path) -> dict[str, bool]:
     """Output file → whether it equals the baseline's, timings aside (paths relative to the demo folder)."""
     same = {}
     for name in ("recon.json", "retrieval.json", "eval/summary.json"):
         ours, theirs = json.loads((out / name).read_text()), json.loads(_read(baseline / name, baseline, out))
+        if name == "recon.json":
+            ours, theirs = _by_run(ours), _by_run(theirs)
         same[name] = untimed(ours) == untimed(theirs)
     results = "eval/results.jsonl"
     same[results] = _records((out / results).read_text()) == _records(_read(baseline / results, baseline, out))
