@@ -70,3 +70,42 @@ def test_summary_layout_and_values():
     assert s["per_rank"]["regsplatfacto"]["pnp"]["2"] == pytest.approx({"10m_15deg": 1 / 3, "2m_10deg": 0.0})
     assert s["recall_best_of_top_k"]["regsplatfacto"]["pnp"]["10m_15deg"] == pytest.approx(2 / 3)
     assert s["failures"]["regsplatfacto"]["pnp"] == pytest.approx(2 / 6)
+
+
+def test_recall_by_revisit_type():
+    """Per revisit type: the confidence pick's recall and median errors over that type's queries
+    alone; hard negatives stay out; a query without a type counts as "unlabelled"."""
+
+    def rec(query, revisit, t, r, relevant=("s1",)):
+        cands = [_cand(1, True, t, r, 0.9)] if t is not None else [_cand(1, False)]
+        return {
+            "variant": "v",
+            "method": "m",
+            "query": query,
+            "revisit": revisit,
+            "relevant_submaps": list(relevant),
+            "candidates": [{**c, "ms": 1.0} for c in cands],
+        }
+
+    records = [
+        rec("r1", "repeat", 0.5, 1.0),
+        rec("r2", "repeat", 5.0, 12.0),
+        rec("r3", "repeat", None, None),
+        rec("x1", "crossing", 30.0, 90.0),
+        rec("b1", "reverse", 1.5, 9.0),
+        rec("b2", "reverse", 8.0, 14.0),
+        rec("u1", None, 0.1, 0.1),
+        rec("p1", "parallel", 0.1, 0.1, relevant=()),
+    ]
+    by = summarise(records, top_k=1)["by_revisit"]["v"]["m"]
+    assert set(by) == {"repeat", "crossing", "reverse", "unlabelled"}
+    assert by["repeat"] == pytest.approx(
+        {"queries": 3, "10m_15deg": 2 / 3, "2m_10deg": 1 / 3, "t_m": 2.75, "r_deg": 6.5}
+    )
+    assert by["crossing"] == pytest.approx(
+        {"queries": 1, "10m_15deg": 0.0, "2m_10deg": 0.0, "t_m": 30.0, "r_deg": 90.0}
+    )
+    assert by["reverse"] == pytest.approx({"queries": 2, "10m_15deg": 1.0, "2m_10deg": 0.5, "t_m": 4.75, "r_deg": 11.5})
+    assert by["unlabelled"]["queries"] == 1 and by["unlabelled"]["2m_10deg"] == 1.0
+    # The types partition the queries: their counts add up to the overall count.
+    assert sum(row["queries"] for row in by.values()) == summarise(records, top_k=1)["queries"]

@@ -10,6 +10,10 @@ summary.json:
      "per_rank": {VARIANT: {METHOD: {"1": {...}, "2": ...}}},       the candidate of that rank alone
      "failures": {VARIANT: {METHOD: fraction of query-candidates without an estimate}},
      "median_errors": {VARIANT: {METHOD: {"t_m": ..., "r_deg": ...}}},  of the confidence pick (recalled or not)
+     "by_revisit": {VARIANT: {METHOD: {REVISIT: {"queries": n, "10m_15deg": r, ..., "t_m", "r_deg"}}}},
+                                                                    recall and median errors of the confidence
+                                                                    pick per revisit type (repeat, reverse,
+                                                                    crossing; "unlabelled" for queries without)
      "ms_per_candidate": {VARIANT: {METHOD: median}},
      "table_i": [{"method", "label", "submaps", "chamfer", "psnr", "ssim", "lpips", "gaussians"}, ...]
                                                                     only given reloc-recon's JSON
@@ -30,6 +34,18 @@ import numpy as np
 from reloc.eval.pose_recall import DEFAULT_THRESHOLDS, recall, recall_best_of, select, threshold_key
 from reloc.eval.table_i import plot_psnr_vs_chamfer, plot_table_i, table_i_rows
 
+UNLABELLED = "unlabelled"
+"""The revisit type of queries that carry none (queries.json without `revisit`)."""
+
+
+def median_errors(picks: list[tuple[float | None, float | None]]) -> dict[str, float | None]:
+    """`{"t_m", "r_deg"}`: the median errors of the queries' picks that have an estimate (None if none)."""
+    errs = [(t, a) for t, a in picks if t is not None]
+    return {
+        "t_m": statistics.median(e[0] for e in errs) if errs else None,
+        "r_deg": statistics.median(e[1] for e in errs) if errs else None,
+    }
+
 
 def summarise(records: list[dict], top_k: int, thresholds=DEFAULT_THRESHOLDS) -> dict:
     groups: dict[tuple[str, str], list[dict]] = defaultdict(list)
@@ -46,6 +62,7 @@ def summarise(records: list[dict], top_k: int, thresholds=DEFAULT_THRESHOLDS) ->
         "per_rank": {},
         "failures": {},
         "median_errors": {},
+        "by_revisit": {},
         "ms_per_candidate": {},
     }
     for (variant, method), recs in sorted(groups.items()):
@@ -69,12 +86,19 @@ def summarise(records: list[dict], top_k: int, thresholds=DEFAULT_THRESHOLDS) ->
         )
         flat = [c for cs in cands for c in cs]
         put("failures", sum(not c["ok"] for c in flat) / max(1, len(flat)))
-        errs = [(t, a) for t, a in picks if t is not None]
+        put("median_errors", median_errors(picks))
+        by_revisit: dict[str, list[tuple[float | None, float | None]]] = defaultdict(list)
+        for r, p in zip(pos, picks, strict=True):
+            by_revisit[r.get("revisit") or UNLABELLED].append(p)
         put(
-            "median_errors",
+            "by_revisit",
             {
-                "t_m": statistics.median(e[0] for e in errs) if errs else None,
-                "r_deg": statistics.median(e[1] for e in errs) if errs else None,
+                kind: {
+                    "queries": len(ps),
+                    **{k: recall(ps, t, a) for k, (t, a) in keys.items()},
+                    **median_errors(ps),
+                }
+                for kind, ps in sorted(by_revisit.items())
             },
         )
         ms = [c["ms"] for c in flat if c["ms"] is not None]
@@ -162,11 +186,11 @@ def write_markdown(summary: dict, path: Path) -> None:
         + " | median t (m) | median R (°) | failures | ms/candidate |",
         "|---" * (6 + len(keys)) + "|",
     ]
+    fmt = lambda v, spec: "–" if v is None else format(v, spec)
     for variant, methods in summary["recall"].items():
         for method, rec in methods.items():
             best = summary["recall_best_of_top_k"][variant][method]
             med = summary["median_errors"][variant][method]
-            fmt = lambda v, spec: "–" if v is None else format(v, spec)
             lines.append(
                 f"| {variant} | {method} | "
                 + " | ".join(f"{rec[k]:.3f} ({best[k]:.3f})" for k in keys)
@@ -174,6 +198,25 @@ def write_markdown(summary: dict, path: Path) -> None:
                 f"{summary['failures'][variant][method]:.2f} | "
                 f"{fmt(summary['ms_per_candidate'][variant][method], '.1f')} |"
             )
+    lines += [
+        "",
+        "## By revisit type",
+        "",
+        "Recall and median errors of the confidence pick, per revisit type of the queries.",
+        "",
+        "| variant | method | revisit | queries | "
+        + " | ".join(f"R@{k}" for k in keys)
+        + " | median t (m) | median R (°) |",
+        "|---" * (6 + len(keys)) + "|",
+    ]
+    for variant, methods in summary["by_revisit"].items():
+        for method, kinds in methods.items():
+            for kind, row in kinds.items():
+                lines.append(
+                    f"| {variant} | {method} | {kind} | {row['queries']} | "
+                    + " | ".join(f"{row[k]:.3f}" for k in keys)
+                    + f" | {fmt(row['t_m'], '.2f')} | {fmt(row['r_deg'], '.1f')} |"
+                )
     lines += ["", "![pose errors per rank](pose_errors_per_rank.png)", ""]
     if summary.get("table_i"):
         lines += [
