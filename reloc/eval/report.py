@@ -65,44 +65,32 @@ def summarise(records: list[dict], top_k: int, thresholds=DEFAULT_THRESHOLDS) ->
         "by_revisit": {},
         "ms_per_candidate": {},
     }
+    recalls = lambda picks: {k: recall(picks, t, a) for k, (t, a) in keys.items()}
     for (variant, method), recs in sorted(groups.items()):
         pos = [r for r in recs if r["relevant_submaps"]]
         out["queries"] = max(out["queries"], len(pos))
         out["hard_negatives"] = max(out["hard_negatives"], len(recs) - len(pos))
         cands = [r["candidates"] for r in pos]
         picks = [select(c, "confidence") for c in cands]
-
-        def put(name: str, value, variant=variant, method=method) -> None:
-            out[name].setdefault(variant, {})[method] = value
-
-        put("recall", {k: recall(picks, t, a) for k, (t, a) in keys.items()})
-        put("recall_best_of_top_k", {k: recall_best_of(cands, top_k, t, a) for k, (t, a) in keys.items()})
-        put(
-            "per_rank",
-            {
-                str(k): {name: recall([select(c, "rank", k) for c in cands], t, a) for name, (t, a) in keys.items()}
-                for k in range(1, top_k + 1)
-            },
-        )
         flat = [c for cs in cands for c in cs]
-        put("failures", sum(not c["ok"] for c in flat) / max(1, len(flat)))
-        put("median_errors", median_errors(picks))
         by_revisit: dict[str, list[tuple[float | None, float | None]]] = defaultdict(list)
         for r, p in zip(pos, picks, strict=True):
             by_revisit[r.get("revisit") or UNLABELLED].append(p)
-        put(
-            "by_revisit",
-            {
-                kind: {
-                    "queries": len(ps),
-                    **{k: recall(ps, t, a) for k, (t, a) in keys.items()},
-                    **median_errors(ps),
-                }
+        ms = [c["ms"] for c in flat if c["ms"] is not None]
+        stats = {
+            "recall": recalls(picks),
+            "recall_best_of_top_k": {k: recall_best_of(cands, top_k, t, a) for k, (t, a) in keys.items()},
+            "per_rank": {str(k): recalls([select(c, "rank", k) for c in cands]) for k in range(1, top_k + 1)},
+            "failures": sum(not c["ok"] for c in flat) / max(1, len(flat)),
+            "median_errors": median_errors(picks),
+            "by_revisit": {
+                kind: {"queries": len(ps), **recalls(ps), **median_errors(ps)}
                 for kind, ps in sorted(by_revisit.items())
             },
-        )
-        ms = [c["ms"] for c in flat if c["ms"] is not None]
-        put("ms_per_candidate", statistics.median(ms) if ms else None)
+            "ms_per_candidate": statistics.median(ms) if ms else None,
+        }
+        for name, value in stats.items():
+            out[name].setdefault(variant, {})[method] = value
     return out
 
 
@@ -173,6 +161,11 @@ def plot_per_rank(records: list[dict], top_k: int, path: Path) -> None:
     plt.close(fig)
 
 
+def _table_header(columns: list[str]) -> list[str]:
+    """A markdown table's header and rule rows."""
+    return ["| " + " | ".join(columns) + " |", "|---" * len(columns) + "|"]
+
+
 def write_markdown(summary: dict, path: Path) -> None:
     keys = list(summary["thresholds"])
     lines = [
@@ -181,10 +174,9 @@ def write_markdown(summary: dict, path: Path) -> None:
         "",
         "Recall of the candidate each method picks by its confidence (best of the top-K in brackets).",
         "",
-        "| variant | method | "
-        + " | ".join(f"R@{k}" for k in keys)
-        + " | median t (m) | median R (°) | failures | ms/candidate |",
-        "|---" * (6 + len(keys)) + "|",
+        *_table_header(
+            ["variant", "method", *(f"R@{k}" for k in keys), "median t (m)", "median R (°)", "failures", "ms/candidate"]
+        ),
     ]
     fmt = lambda v, spec: "–" if v is None else format(v, spec)
     for variant, methods in summary["recall"].items():
@@ -204,10 +196,9 @@ def write_markdown(summary: dict, path: Path) -> None:
         "",
         "Recall and median errors of the confidence pick, per revisit type of the queries.",
         "",
-        "| variant | method | revisit | queries | "
-        + " | ".join(f"R@{k}" for k in keys)
-        + " | median t (m) | median R (°) |",
-        "|---" * (6 + len(keys)) + "|",
+        *_table_header(
+            ["variant", "method", "revisit", "queries", *(f"R@{k}" for k in keys), "median t (m)", "median R (°)"]
+        ),
     ]
     for variant, methods in summary["by_revisit"].items():
         for method, kinds in methods.items():
@@ -222,8 +213,7 @@ def write_markdown(summary: dict, path: Path) -> None:
         lines += [
             "## Table I: reconstruction quality (mean over submaps)",
             "",
-            "| variant | submaps | Chamfer (m) ↓ | PSNR ↑ | SSIM ↑ | LPIPS ↓ | Gaussians |",
-            "|---" * 7 + "|",
+            *_table_header(["variant", "submaps", "Chamfer (m) ↓", "PSNR ↑", "SSIM ↑", "LPIPS ↓", "Gaussians"]),
         ]
         for r in summary["table_i"]:
             lpips = "n/a" if r["lpips"] is None else f"{r['lpips']:.3f}"
