@@ -458,11 +458,11 @@ class EvalStage:
 
     map: Path
     """The map folder (map.json; query image paths are relative to it)."""
-    retrieval: Path
-    """Candidates per query: the file `reloc-retrieve` wrote."""
     runs: list[Path]
     """Folders holding the trained runs (…/<submap>/<variant>/<timestamp>/config.yml)."""
     out: Path
+    retrieval: Path | None = None
+    """Candidates per query: the file `reloc-retrieve` wrote (not read with --eval.retrieval oracle)."""
     queries: Path | None = None
     """queries.json (default: MAP/queries.json)."""
     variants: list[str] | None = None

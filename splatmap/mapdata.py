@@ -29,6 +29,7 @@ class Query:
     revisit: str = ""
     timestamp: float | None = None
     gt_depth_path: Path | None = None
+    covisible_keyframes: tuple[str, ...] = ()  # "SUBMAP/KEYFRAME": ground-truth covisible keyframes
 
 
 def _json(path: Path) -> dict:
@@ -90,6 +91,12 @@ def load_queries(root: Path, path: Path | None = None, submaps: list[SubmapEntry
         relevant = tuple(q.get("relevant_submaps", []))
         if known is not None and not set(relevant) <= known:
             raise SubmapFormatError(f"{where}: relevant submaps {sorted(set(relevant) - known)} are not in map.json")
+        covisible = tuple(q.get("covisible_keyframes", []))
+        bad = [k for k in covisible if k.count("/") != 1 or (known is not None and k.split("/")[0] not in known)]
+        if bad:
+            raise SubmapFormatError(
+                f"{where}: covisible_keyframes {bad[:3]} are not SUBMAP/KEYFRAME of map.json's submaps"
+            )
         depth = q.get("gt_depth_file_path")
         queries.append(
             Query(
@@ -101,6 +108,7 @@ def load_queries(root: Path, path: Path | None = None, submaps: list[SubmapEntry
                 revisit=q.get("revisit", ""),
                 timestamp=q.get("timestamp"),
                 gt_depth_path=root / depth if depth else None,
+                covisible_keyframes=covisible,
             )
         )
     return queries

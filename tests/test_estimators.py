@@ -5,11 +5,12 @@ failed candidate that counts against recall; a refined method wraps its base and
 prior instead of estimating again."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from reloc.eval.localize import DEFAULT_METHODS, METHODS, EvalConfig, evaluate
+from reloc.eval.localize import DEFAULT_METHODS, METHODS, EvalConfig, evaluate, keyframe_centres, oracle_candidates
 from reloc.eval.report import summarise
 from reloc.pose.estimator import Candidate, PoseResult, QueryImage
 from reloc.pose.estimators import ESTIMATORS, EstimatorContext, PnPEstimator, Refined, SixDGSEstimator, make_estimator
@@ -187,6 +188,71 @@ def test_refine_settings_stay_out_of_an_evaluation_that_reads_none(tiny_world, t
     )
     config = json.loads((tmp_path / "out" / "eval_config.json").read_text())["config"]
     assert "refine" not in config and config["methods"] == ["blind"]
+    assert "retrieval" not in config  # the default: an evaluation from before the oracle resumes
+
+
+def test_oracle_candidates_are_the_relevant_submaps_covisible_keyframes_first(small_world):
+    """Perfect retrieval: the relevant submaps in queries.json's order, each with all its keyframes,
+    the query's covisible ones first, each group nearest first; centres in the world frame."""
+    entries = load_map(small_world)
+    centres = {e.name: keyframe_centres(e) for e in entries}
+    for e in entries:  # world centre = T_world_submap @ camera-to-submap (transforms.json)
+        frames = json.loads((e.path / "transforms.json").read_text())["frames"]
+        for f in frames:
+            expected = (e.T_world_submap @ np.asarray(f["transform_matrix"]))[:3, 3]
+            np.testing.assert_allclose(centres[e.name][Path(f["file_path"]).stem], expected)
+    queries = load_queries(small_world, submaps=entries)
+    raw = {r["name"]: r for r in json.loads((small_world / "queries.json").read_text())["queries"]}
+    assert all(list(q.covisible_keyframes) == raw[q.name]["covisible_keyframes"] for q in queries)
+    assert any(q.covisible_keyframes for q in queries if q.revisit == "repeat")
+    for q in queries:
+        got = oracle_candidates(q, centres)
+        assert [c["submap"] for c in got["candidates"]] == list(q.relevant_submaps)
+        assert [c["rank"] for c in got["candidates"]] == list(range(1, len(q.relevant_submaps) + 1))
+        for c in got["candidates"]:
+            frames = [f["frame"] for f in got["top_frames"] if f["submap"] == c["submap"]]
+            assert sorted(frames) == sorted(centres[c["submap"]]) and c["best_frame"] == frames[0]
+            covisible = [f"{c['submap']}/{f}" in q.covisible_keyframes for f in frames]
+            assert covisible == sorted(covisible, reverse=True)  # covisible ones first
+            d = [float(np.linalg.norm(centres[c["submap"]][f] - q.c2w_gl_world[:3, 3])) for f in frames]
+            n = sum(covisible)
+            assert d[:n] == sorted(d[:n]) and d[n:] == sorted(d[n:])
+
+
+def test_oracle_retrieval_tries_exactly_the_relevant_submaps(small_world, tmp_path, monkeypatch):
+    """`--eval.retrieval oracle`: no retrieval file; each query is tried against its relevant
+    submaps only (the top K of them), with the oracle's keyframes; a retrieval file given with the
+    oracle, or none without it, is refused before anything is written."""
+    submaps = WorldSubmaps(small_world, untrained="")
+    seen = []
+
+    class Recording(Counted):
+        def estimate(self, query, candidate, prior=None):
+            seen.append((query.name, candidate.submap.entry.name, candidate.top_frames, candidate.best_frame))
+            return super().estimate(query, candidate, prior)
+
+    monkeypatch.setitem(ESTIMATORS, "blind", lambda ctx: Recording(lambda name, entry: None, []))
+    cfg = EvalConfig(methods=("blind",), top_k=2, retrieval="oracle")
+    for retrieval, config in ((tmp_path / "ret.json", cfg), (None, EvalConfig(methods=("blind",)))):
+        with pytest.raises(ValueError, match=r"--retrieval FILE .* only needed, with --eval.retrieval retrieved"):
+            evaluate(small_world, retrieval, [], tmp_path / "out", config, submaps=submaps)
+        assert not (tmp_path / "out" / "eval_config.json").exists()
+    records = evaluate(small_world, None, [], tmp_path / "out", cfg, submaps=submaps)
+    queries = {q.name: q for q in load_queries(small_world, submaps=load_map(small_world))}
+    assert len(records) == len(queries)
+    centres = {e.name: keyframe_centres(e) for e in submaps.entries.values()}
+    for r in records:
+        q = queries[r["query"]]
+        assert [c["submap"] for c in r["candidates"]] == list(q.relevant_submaps[:2])
+        assert all(c["relevant"] for c in r["candidates"])
+    oracle = {q: oracle_candidates(queries[q], centres) for q in queries}
+    assert len(seen) == sum(len(r["candidates"]) for r in records) > 0
+    for name, submap, frames, best in seen:
+        expected = oracle[name]
+        assert frames == tuple(f["frame"] for f in expected["top_frames"] if f["submap"] == submap)
+        assert best == next(c["best_frame"] for c in expected["candidates"] if c["submap"] == submap)
+    settings = json.loads((tmp_path / "out" / "eval_config.json").read_text())
+    assert settings["retrieval"] == "oracle" and settings["config"]["retrieval"] == "oracle"
 
 
 @pytest.fixture(scope="module")

@@ -56,6 +56,11 @@ def test_query_errors(world_copy):
     (world_copy / "queries.json").write_text(json.dumps(meta))
     with pytest.raises(SubmapFormatError, match=r"query 0 .*\['submap_099'\] are not in map.json"):
         load_queries(world_copy, submaps=load_map(world_copy))
+    meta["queries"][0]["relevant_submaps"] = []
+    meta["queries"][0]["covisible_keyframes"] = ["submap_099/kf_0001", "kf_0002"]
+    (world_copy / "queries.json").write_text(json.dumps(meta))
+    with pytest.raises(SubmapFormatError, match=r"query 0 .*covisible_keyframes \['submap_099/kf_0001', 'kf_0002'\]"):
+        load_queries(world_copy, submaps=load_map(world_copy))
 
 
 def test_validate_command(tiny_world, world_copy):

@@ -242,9 +242,9 @@ def run_demo(cmd: DemoCommand, console: Console) -> dict:
     n_eval = write_eval_queries(world / "queries.json", submaps, out / "queries_eval.json")
     eval_cfg = EvalStage(
         world,
-        retrieve_cfg.out,
         [runs],
         out / "eval",
+        retrieve_cfg.out,
         out / "queries_eval.json",
         list(cmd.methods),
         recon_cfg.out,

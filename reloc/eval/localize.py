@@ -17,6 +17,7 @@ from collections import OrderedDict
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -32,6 +33,7 @@ from reloc.pose.sixdgs import SixDGSConfig
 from reloc.pose.sixdgs_train import TrainConfig
 from splatmap.camera import c2w_cv_from_gl, c2w_gl_from_cv
 from splatmap.mapdata import Query, SubmapEntry, load_map, load_queries
+from splatmap.submap import load_submap
 
 METHODS = tuple(ESTIMATORS)
 """The registered methods (`reloc.pose.estimators.ESTIMATORS`)."""
@@ -44,6 +46,10 @@ few renders match their query (docs/results.md, "Render-and-compare refinement")
 class EvalConfig:
     methods: tuple[str, ...] = DEFAULT_METHODS
     """Registered methods (`reloc.pose.estimators.ESTIMATORS`)."""
+    retrieval: Literal["retrieved", "oracle"] = "retrieved"
+    """retrieved: the candidates of the retrieval file. oracle: retrieval taken out: each query's
+    relevant submaps (ground truth, most overlapping first), their keyframes ranked by
+    `oracle_candidates`; the pose methods' recall when retrieval makes no mistake."""
     refine: RefineConfig = field(default_factory=RefineConfig)
     """Rounds and acceptance of the `-refined` methods (their matcher and RANSAC: `pnp`'s)."""
     top_k: int = 3
@@ -171,6 +177,32 @@ class TrainedSubmaps:
         return self._loaded[(name, variant)]
 
 
+def oracle_candidates(q: Query, keyframe_centres: dict[str, dict[str, np.ndarray]]) -> dict:
+    """Query `q`'s candidates in the retrieval file's layout (`reloc-retrieve`) as perfect retrieval
+    would give them: its relevant submaps in their order (most overlapping first), and each one's
+    keyframes, its covisible ones first (`q.covisible_keyframes`), each group nearest first (camera
+    centres, world frame). `keyframe_centres`: submap -> keyframe -> world centre `[3]`."""
+    centre = q.c2w_gl_world[:3, 3]
+    candidates, frames = [], []
+    for rank, submap in enumerate(q.relevant_submaps, 1):
+        centres = keyframe_centres[submap]
+        ranked = sorted(
+            centres,
+            key=lambda k: (f"{submap}/{k}" not in q.covisible_keyframes, float(np.linalg.norm(centres[k] - centre))),
+        )
+        candidates.append({"rank": rank, "submap": submap, "best_frame": ranked[0]})
+        frames += [{"frame": k, "submap": submap} for k in ranked]
+    return {"query": q.name, "candidates": candidates, "top_frames": frames}
+
+
+def keyframe_centres(entry: SubmapEntry) -> dict[str, np.ndarray]:
+    """Keyframe name -> camera centre `[3]` in the world frame, of submap `entry`."""
+    T = entry.T_world_submap
+    return {
+        kf.name: T[:3, :3] @ kf.c2w_gl[:3, 3] + T[:3, 3] for kf in load_submap(entry.path, check_images=False).keyframes
+    }
+
+
 def _records(path: Path) -> Iterator[dict]:
     if path.is_file():
         for line in path.read_text().splitlines():
@@ -180,7 +212,7 @@ def _records(path: Path) -> Iterator[dict]:
 
 def evaluate(
     map_root: Path,
-    retrieval: Path,
+    retrieval: Path | None,
     run_folders: list[Path],
     out: Path,
     cfg: EvalConfig = EvalConfig(),
@@ -188,15 +220,24 @@ def evaluate(
     variants: list[str] | None = None,
     submaps: TrainedSubmaps | None = None,
 ) -> list[dict]:
-    """Run (or resume) the evaluation; returns every record of `out/results.jsonl`. `submaps`: the
-    loaded runs to use (and share with `render_panels`), by default loaded from `run_folders`."""
+    """Run (or resume) the evaluation; returns every record of `out/results.jsonl`. `retrieval`:
+    the retrieval file (None with `cfg.retrieval == "oracle"`). `submaps`: the loaded runs to use
+    (and share with `render_panels`), by default loaded from `run_folders`."""
     out.mkdir(parents=True, exist_ok=True)
     context = EstimatorContext(cfg)
     estimators = {m: make_estimator(m, context) for m in cfg.methods}
     config = json.loads(json.dumps(asdict(cfg), default=str))
     if not any("refine" in e.config_fields for e in estimators.values()):
         del config["refine"]  # unused, so it neither splits evaluations nor refuses ones from before it existed
-    settings = {"map": str(Path(map_root).resolve()), "retrieval": str(Path(retrieval).resolve()), "config": config}
+    if (retrieval is None) != (cfg.retrieval == "oracle"):
+        raise ValueError(
+            "--retrieval FILE (reloc-retrieve's output) is needed, and only needed, with --eval.retrieval retrieved "
+            f"(given: {retrieval}, --eval.retrieval {cfg.retrieval}); the oracle's candidates come from queries.json"
+        )
+    if cfg.retrieval == "retrieved":
+        del config["retrieval"]  # the default: evaluations from before the oracle existed resume
+    source = "oracle" if retrieval is None else str(Path(retrieval).resolve())
+    settings = {"map": str(Path(map_root).resolve()), "retrieval": source, "config": config}
     settings_path = out / "eval_config.json"
     if settings_path.is_file() and json.loads(settings_path.read_text()) != settings:
         raise ValueError(f"{out}: holds an evaluation with other settings ({settings_path}); use another --out")
@@ -204,11 +245,15 @@ def evaluate(
 
     submaps = submaps or TrainedSubmaps(map_root, run_folders, cfg)
     queries = {q.name: q for q in load_queries(map_root, queries_file, list(submaps.entries.values()))}
-    ret = json.loads(Path(retrieval).read_text())
-    by_query = {r["query"]: r for r in ret["queries"]}
-    missing = sorted(set(queries) - set(by_query))
-    if missing:
-        raise ValueError(f"{retrieval}: has no candidates for queries {missing[:5]}; rerun reloc-retrieve on them")
+    if retrieval is None:
+        relevant = {s for q in queries.values() for s in q.relevant_submaps}
+        centres = {s: keyframe_centres(submaps.entries[s]) for s in sorted(relevant)}
+        by_query = {name: oracle_candidates(q, centres) for name, q in queries.items()}
+    else:
+        by_query = {r["query"]: r for r in json.loads(Path(retrieval).read_text())["queries"]}
+        missing = sorted(set(queries) - set(by_query))
+        if missing:
+            raise ValueError(f"{retrieval}: has no candidates for queries {missing[:5]}; rerun reloc-retrieve on them")
     variants = variants or submaps.variants
     results_path = out / "results.jsonl"
     # Candidates per (variant, method, query), done or made now: a method with a prior method (a
