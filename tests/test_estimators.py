@@ -236,7 +236,7 @@ def test_oracle_retrieval_tries_exactly_the_relevant_submaps(small_world, tmp_pa
     for retrieval, config in ((tmp_path / "ret.json", cfg), (None, EvalConfig(methods=("blind",)))):
         with pytest.raises(ValueError, match=r"--retrieval FILE .* only needed, with --eval.retrieval retrieved"):
             evaluate(small_world, retrieval, [], tmp_path / "out", config, submaps=submaps)
-        assert not (tmp_path / "out" / "eval_config.json").exists()
+        assert not (tmp_path / "out").exists()
     records = evaluate(small_world, None, [], tmp_path / "out", cfg, submaps=submaps)
     queries = {q.name: q for q in load_queries(small_world, submaps=load_map(small_world))}
     assert len(records) == len(queries)

@@ -1,7 +1,7 @@
 """`reloc-eval --map DIR --retrieval FILE --runs DIR... --out OUT`: relocalize every query of the
-map against its retrieved candidate submaps (or, with `--eval.retrieval oracle`, its relevant
-ones) with each method (6DGS improved / paper, PnP, and
-6DGS improved and PnP refined by rendering at their estimate), for every trained variant found
+map against its retrieved candidate submaps (or, with `--eval.retrieval oracle` and no
+--retrieval, its relevant ones) with each method (6DGS improved / paper, PnP, and 6DGS improved
+and PnP refined by rendering at their estimate), for every trained variant found
 under --runs, and write OUT/summary.json, per_query.csv, report.md, pose_errors_per_rank.png,
 qualitative panels (OUT/panels/) and, with --recon (reloc-recon's JSON), Table I and PSNR vs
 Chamfer. Per-query results stream to OUT/results.jsonl; a rerun resumes."""

@@ -197,10 +197,8 @@ def oracle_candidates(q: Query, keyframe_centres: dict[str, dict[str, np.ndarray
 
 def keyframe_centres(entry: SubmapEntry) -> dict[str, np.ndarray]:
     """Keyframe name -> camera centre `[3]` in the world frame, of submap `entry`."""
-    T = entry.T_world_submap
-    return {
-        kf.name: T[:3, :3] @ kf.c2w_gl[:3, 3] + T[:3, 3] for kf in load_submap(entry.path, check_images=False).keyframes
-    }
+    keyframes = load_submap(entry.path, check_images=False).keyframes
+    return {kf.name: (entry.T_world_submap @ kf.c2w_gl)[:3, 3] for kf in keyframes}
 
 
 def _records(path: Path) -> Iterator[dict]:
@@ -223,17 +221,17 @@ def evaluate(
     """Run (or resume) the evaluation; returns every record of `out/results.jsonl`. `retrieval`:
     the retrieval file (None with `cfg.retrieval == "oracle"`). `submaps`: the loaded runs to use
     (and share with `render_panels`), by default loaded from `run_folders`."""
+    if (retrieval is None) != (cfg.retrieval == "oracle"):
+        raise ValueError(
+            "--retrieval FILE (reloc-retrieve's output) is needed, and only needed, with --eval.retrieval retrieved "
+            f"(given: {retrieval}, --eval.retrieval {cfg.retrieval}); the oracle's candidates come from queries.json"
+        )
     out.mkdir(parents=True, exist_ok=True)
     context = EstimatorContext(cfg)
     estimators = {m: make_estimator(m, context) for m in cfg.methods}
     config = json.loads(json.dumps(asdict(cfg), default=str))
     if not any("refine" in e.config_fields for e in estimators.values()):
         del config["refine"]  # unused, so it neither splits evaluations nor refuses ones from before it existed
-    if (retrieval is None) != (cfg.retrieval == "oracle"):
-        raise ValueError(
-            "--retrieval FILE (reloc-retrieve's output) is needed, and only needed, with --eval.retrieval retrieved "
-            f"(given: {retrieval}, --eval.retrieval {cfg.retrieval}); the oracle's candidates come from queries.json"
-        )
     if cfg.retrieval == "retrieved":
         del config["retrieval"]  # the default: evaluations from before the oracle existed resume
     source = "oracle" if retrieval is None else str(Path(retrieval).resolve())
