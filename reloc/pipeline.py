@@ -22,6 +22,7 @@ from typing import Annotated, Literal
 import torch
 import tyro
 
+from reloc.eval.ideal_map import IdealSubmaps
 from reloc.eval.localize import EvalConfig, TrainedSubmaps
 from reloc.mvs.consistency import ConsistencyConfig
 from reloc.mvs.fill import FillConfig
@@ -458,9 +459,10 @@ class EvalStage:
 
     map: Path
     """The map folder (map.json; query image paths are relative to it)."""
-    runs: list[Path]
-    """Folders holding the trained runs (…/<submap>/<variant>/<timestamp>/config.yml)."""
     out: Path
+    runs: list[Path] = field(default_factory=list)
+    """Folders holding the trained runs (…/<submap>/<variant>/<timestamp>/config.yml); not read
+    with --eval.map ideal."""
     retrieval: Path | None = None
     """Candidates per query: the file `reloc-retrieve` wrote (not read with --eval.retrieval oracle)."""
     queries: Path | None = None
@@ -471,6 +473,9 @@ class EvalStage:
     """reloc-recon's JSON for these runs: adds Table I and PSNR vs Chamfer to the report."""
     panels: int = 4
     """Queries per (variant, method) in the qualitative panels (0: none)."""
+    view_quality: bool = True
+    """Render each variant's map at every query's true pose and compare it with the query
+    (`reloc.eval.view_quality`: PSNR, SSIM, LPIPS, coverage per revisit type)."""
     eval: EvalConfig = field(default_factory=EvalConfig)
 
 
@@ -480,6 +485,7 @@ def evaluate(cfg: EvalStage) -> dict:
     from reloc.eval.localize import evaluate as localize_queries
     from reloc.eval.panels import render_panels
     from reloc.eval.report import write_outputs
+    from reloc.eval.view_quality import summarise_view_quality, view_quality
 
     fresh_random_state()
     recon_results = None
@@ -487,7 +493,13 @@ def evaluate(cfg: EvalStage) -> dict:
         if not cfg.recon.is_file():
             raise FileNotFoundError(f"{cfg.recon}: no such reloc-recon file")
         recon_results = json.loads(cfg.recon.read_text())
-    submaps = TrainedSubmaps(cfg.map, cfg.runs, cfg.eval)  # loaded once, for the poses and the panels
+    # Loaded once, for the poses and the panels.
+    submaps = IdealSubmaps(cfg.map) if cfg.eval.map == "ideal" else TrainedSubmaps(cfg.map, cfg.runs, cfg.eval)
     records = localize_queries(cfg.map, cfg.retrieval, cfg.runs, cfg.out, cfg.eval, cfg.queries, cfg.variants, submaps)
     panels = render_panels(records, cfg.map, submaps, cfg.out, cfg.queries, cfg.panels) if cfg.panels > 0 else None
-    return write_outputs(records, cfg.out, cfg.eval.top_k, recon_results, panels)
+    quality = None
+    if cfg.view_quality:
+        queries = load_queries(cfg.map, cfg.queries, list(submaps.entries.values()))
+        variants = sorted({r["variant"] for r in records})
+        quality = summarise_view_quality(view_quality(queries, submaps, variants, cfg.out))
+    return write_outputs(records, cfg.out, cfg.eval.top_k, recon_results, panels, quality)

@@ -202,6 +202,10 @@ def test_reloc_eval_end_to_end(shared_runs, tmp_path):
         "200",
         "--eval.sixdgs-train.steps",
         "10",
+        "--eval.novel-pnp.headings",
+        "4",
+        "--eval.novel-pnp.lateral-m",
+        "0",
         "--recon",
         str(recon_file),
         "--panels",
@@ -228,12 +232,17 @@ def test_reloc_eval_end_to_end(shared_runs, tmp_path):
     assert set(summary["recall"]) == {"regsplatfacto", "regsplatfacto-photo"}
     for methods in summary["recall"].values():
         assert set(methods) == set(METHODS)
-        assert set(METHODS) == {"6dgs-improved", "6dgs-paper", "pnp", "6dgs-improved-refined", "pnp-refined"}
         for m in methods.values():
             assert set(m) == {"10m_15deg", "2m_10deg"} and all(0.0 <= v <= 1.0 for v in m.values())
             assert m["2m_10deg"] <= m["10m_15deg"]
     run = outputs / runs["regsplatfacto"].relative_to(shared)
     assert (run.parent / "sixdgs" / "effnet_lite0.pt").is_file()  # saved next to the checkpoint
+    assert len(list(run.parent.glob("novel_views_*.npz"))) == 1  # the novel-view references too
+    quality = summary["view_quality"]
+    assert set(quality) == {"regsplatfacto", "regsplatfacto-photo"}
+    for kinds in quality.values():
+        assert sum(k["queries"] for k in kinds.values()) == summary["queries"]
+        assert all(k["coverage"] is None or 0.0 <= k["coverage"] <= 1.0 for k in kinds.values())
     assert [r["method"] for r in summary["table_i"]] == ["regsplatfacto-photo", "regsplatfacto"]  # the paper's order
     assert summary["table_i"][1]["chamfer"] == pytest.approx(recon_results[str(runs["regsplatfacto"])]["chamfer"])
     for variant in ("regsplatfacto", "regsplatfacto-photo"):

@@ -13,7 +13,15 @@ import pytest
 from reloc.eval.localize import DEFAULT_METHODS, METHODS, EvalConfig, evaluate, keyframe_centres, oracle_candidates
 from reloc.eval.report import summarise
 from reloc.pose.estimator import Candidate, PoseResult, QueryImage
-from reloc.pose.estimators import ESTIMATORS, EstimatorContext, PnPEstimator, Refined, SixDGSEstimator, make_estimator
+from reloc.pose.estimators import (
+    ESTIMATORS,
+    EstimatorContext,
+    NovelPnPEstimator,
+    PnPEstimator,
+    Refined,
+    SixDGSEstimator,
+    make_estimator,
+)
 from reloc.pose.pnp import PnPConfig
 from reloc.world.config import PRESETS
 from reloc.world.terrain_view import keyframe_in_world, terrain_renderer
@@ -71,16 +79,28 @@ class WorldSubmaps:
 
 def test_registry_resolves_every_method_and_refuses_unknown_ones():
     assert (
-        METHODS == tuple(ESTIMATORS) == ("6dgs-improved", "6dgs-paper", "pnp", "6dgs-improved-refined", "pnp-refined")
+        METHODS
+        == tuple(ESTIMATORS)
+        == (
+            "6dgs-improved",
+            "6dgs-paper",
+            "pnp",
+            "novel-pnp",
+            "6dgs-improved-refined",
+            "pnp-refined",
+            "novel-pnp-refined",
+        )
     )
     assert DEFAULT_METHODS == ("6dgs-improved", "6dgs-paper", "pnp")
     ctx = EstimatorContext(EvalConfig())
     built = {m: make_estimator(m, ctx) for m in METHODS}
     assert [built[m].mode for m in ("6dgs-improved", "6dgs-paper")] == ["improved", "paper"]
     assert isinstance(built["6dgs-paper"], SixDGSEstimator) and isinstance(built["pnp"], PnPEstimator)
+    assert isinstance(built["novel-pnp"], NovelPnPEstimator) and "novel_pnp" in built["novel-pnp"].config_fields
     for method, base, cls in (
         ("6dgs-improved-refined", "6dgs-improved", SixDGSEstimator),
         ("pnp-refined", "pnp", PnPEstimator),
+        ("novel-pnp-refined", "novel-pnp", NovelPnPEstimator),
     ):
         refined = built[method]
         assert isinstance(refined, Refined) and isinstance(refined.base, cls) and refined.prior_method == base
@@ -89,7 +109,7 @@ def test_registry_resolves_every_method_and_refuses_unknown_ones():
     with pytest.raises(
         ValueError,
         match=r"unknown pose estimation method 'pnp-fine'; registered: \['6dgs-improved', "
-        r"'6dgs-paper', 'pnp', '6dgs-improved-refined', 'pnp-refined'\]",
+        r"'6dgs-paper', 'pnp', 'novel-pnp', '6dgs-improved-refined', 'pnp-refined', 'novel-pnp-refined'\]",
     ):
         make_estimator("pnp-fine", ctx)
 
@@ -188,7 +208,7 @@ def test_refine_settings_stay_out_of_an_evaluation_that_reads_none(tiny_world, t
     )
     config = json.loads((tmp_path / "out" / "eval_config.json").read_text())["config"]
     assert "refine" not in config and config["methods"] == ["blind"]
-    assert "retrieval" not in config  # the default: an evaluation from before the oracle resumes
+    assert "retrieval" not in config and "map" not in config  # defaults: evaluations from before them resume
 
 
 def test_oracle_candidates_are_the_relevant_submaps_covisible_keyframes_first(small_world):

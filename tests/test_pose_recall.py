@@ -109,3 +109,71 @@ def test_recall_by_revisit_type():
     assert by["unlabelled"]["queries"] == 1 and by["unlabelled"]["2m_10deg"] == 1.0
     # The types partition the queries: their counts add up to the overall count.
     assert sum(row["queries"] for row in by.values()) == summarise(records, top_k=1)["queries"]
+
+
+def test_hard_negatives_accepted():
+    """Queries without a relevant submap: the share the confidence pick gives a pose, and the share
+    whose pick the map verified (confidence above 1); None for a method that saw none."""
+
+    def rec(method, query, cands, relevant=()):
+        return {
+            "variant": "v",
+            "method": method,
+            "query": query,
+            "revisit": "parallel",
+            "relevant_submaps": list(relevant),
+            "candidates": [{**c, "ms": 1.0} for c in cands],
+        }
+
+    records = [
+        rec("m", "p1", [_cand(1, True, 40.0, 90.0, 1.3), _cand(2, True, 30.0, 80.0, 0.4)]),
+        rec("m", "p2", [_cand(1, True, 40.0, 90.0, 0.7), _cand(2, False)]),
+        rec("m", "p3", [_cand(1, False), _cand(2, False)]),
+        rec("m", "p4", [_cand(1, True, 40.0, 90.0, 0.9), _cand(2, True, 30.0, 80.0, 1.01)]),
+        rec("n", "q1", [_cand(1, True, 1.0, 1.0, 0.9)], relevant=("s1",)),
+    ]
+    accepted = summarise(records, top_k=2)["hard_negatives_accepted"]["v"]
+    assert accepted["m"] == pytest.approx({"any": 3 / 4, "verified": 2 / 4})
+    assert accepted["n"] is None
+
+
+def test_view_quality_summary_and_masked_metrics():
+    """Means per (variant, revisit) over the rendered queries; PSNR over a mask against its closed
+    form; SSIM of an image with itself is 1."""
+    from reloc.eval.view_quality import masked_psnr, masked_ssim, summarise_view_quality
+
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 256, (24, 32, 3), dtype=np.uint8)
+    render = image.copy()
+    mask = np.zeros((24, 32), bool)
+    mask[:12] = True
+    render[~mask] = 0  # outside the mask: ignored
+    render[:6] = np.clip(image[:6].astype(int) + 51, 0, 255).astype(np.uint8)
+    diff = (render[mask].astype(float) - image[mask]) / 255.0
+    assert masked_psnr(render, image, mask) == pytest.approx(10 * np.log10(1 / np.mean(diff**2)))
+    assert masked_ssim(image, image, mask) == pytest.approx(1.0)
+    assert masked_ssim(render, image, mask) < 0.99
+
+    def row(q, revisit, psnr, coverage, submap="s1"):
+        return {
+            "variant": "v",
+            "query": q,
+            "revisit": revisit,
+            "submap": submap,
+            "psnr": psnr,
+            "ssim": 0.5,
+            "lpips": None,
+            "coverage": coverage,
+        }
+
+    records = [
+        row("a", "repeat", 20.0, 0.9),
+        row("b", "repeat", 22.0, 0.7),
+        row("c", "reverse", 15.0, 0.3),
+        row("d", "reverse", None, None, submap=None),
+    ]
+    s = summarise_view_quality(records)["v"]
+    assert s["repeat"] == pytest.approx(
+        {"queries": 2, "unrendered": 0, "psnr": 21.0, "ssim": 0.5, "lpips": None, "coverage": 0.8}
+    )
+    assert s["reverse"]["queries"] == 2 and s["reverse"]["unrendered"] == 1 and s["reverse"]["psnr"] == 15.0

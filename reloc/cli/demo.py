@@ -242,14 +242,14 @@ def run_demo(cmd: DemoCommand, console: Console) -> dict:
     n_eval = write_eval_queries(world / "queries.json", submaps, out / "queries_eval.json")
     eval_cfg = EvalStage(
         world,
-        [runs],
         out / "eval",
-        retrieve_cfg.out,
-        out / "queries_eval.json",
-        list(cmd.methods),
-        recon_cfg.out,
-        cmd.panels,
-        eval_config(cmd, device),
+        runs=[runs],
+        retrieval=retrieve_cfg.out,
+        queries=out / "queries_eval.json",
+        variants=list(cmd.methods),
+        recon=recon_cfg.out,
+        panels=cmd.panels,
+        eval=eval_config(cmd, device),
     )
     stages.run("eval", lambda: eval_cli.show(evaluate(eval_cfg), eval_cfg, console))
     record = {

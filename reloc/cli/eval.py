@@ -1,10 +1,17 @@
 """`reloc-eval --map DIR --retrieval FILE --runs DIR... --out OUT`: relocalize every query of the
-map against its retrieved candidate submaps (or, with `--eval.retrieval oracle` and no
---retrieval, its relevant ones) with each method (6DGS improved / paper, PnP, and 6DGS improved
-and PnP refined by rendering at their estimate), for every trained variant found
-under --runs, and write OUT/summary.json, per_query.csv, report.md, pose_errors_per_rank.png,
+map against its retrieved candidate submaps with each method (6DGS improved / paper, PnP against
+the keyframes, PnP against views rendered at revisit poses (`novel-pnp`), and their refinement by
+rendering at the estimate), for every trained variant found under --runs, and write
+OUT/summary.json, per_query.csv, report.md, pose_errors_per_rank.png (by revisit type),
 qualitative panels (OUT/panels/) and, with --recon (reloc-recon's JSON), Table I and PSNR vs
-Chamfer. Per-query results stream to OUT/results.jsonl; a rerun resumes."""
+Chamfer. Per-query results stream to OUT/results.jsonl; a rerun resumes.
+
+The ladder that says where a query is lost: `--eval.retrieval oracle` (no --retrieval) tries each
+query against its relevant submaps only (retrieval taken out); `--eval.map ideal` (generated
+worlds; no --runs) draws what the methods match against with the world's own renderer instead of
+Gaussians (the pose method's ceiling); and each variant's map is rendered at every query's true
+pose and compared with the query (PSNR, SSIM, LPIPS, coverage per revisit type: the map's quality
+where the revisits look, with no pose method involved; `--no-view-quality` skips it)."""
 
 from __future__ import annotations
 

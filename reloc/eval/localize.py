@@ -24,9 +24,11 @@ import torch
 from PIL import Image
 from rich.progress import Progress
 
+from reloc.eval.ideal_map import IdealSubmaps
 from reloc.eval.pose_recall import pose_errors
 from reloc.pose.estimator import Candidate, PoseEstimator, PoseResult, QueryImage
 from reloc.pose.estimators import ESTIMATORS, EstimatorContext, make_estimator
+from reloc.pose.novel_pnp import NovelPnPConfig
 from reloc.pose.pnp import PnPConfig, Reference
 from reloc.pose.refine import RefineConfig
 from reloc.pose.sixdgs import SixDGSConfig
@@ -50,6 +52,10 @@ class EvalConfig:
     """retrieved: the candidates of the retrieval file. oracle: retrieval taken out: each query's
     relevant submaps (ground truth, most overlapping first), their keyframes ranked by
     `oracle_candidates`; the pose methods' recall when retrieval makes no mistake."""
+    map: Literal["trained", "ideal"] = "trained"
+    """trained: the Gaussians of the runs found. ideal (generated worlds): the world's own renderer
+    draws what the methods match against (`reloc.eval.ideal_map`), one variant `ideal`: the pose
+    method's ceiling on that world. 6DGS needs Gaussians and is refused there."""
     refine: RefineConfig = field(default_factory=RefineConfig)
     """Rounds and acceptance of the `-refined` methods (their matcher and RANSAC: `pnp`'s)."""
     top_k: int = 3
@@ -57,6 +63,8 @@ class EvalConfig:
     pnp_references: int = 3
     """PnP: the candidate submap's best-retrieved keyframes matched against the query."""
     pnp: PnPConfig = field(default_factory=PnPConfig)
+    novel_pnp: NovelPnPConfig = field(default_factory=NovelPnPConfig)
+    """novel-pnp: where its reference views are rendered and how many a query is matched with."""
     sixdgs: SixDGSConfig = field(default_factory=SixDGSConfig)
     """6DGS settings used when a module is missing and --train-missing is given; an existing module keeps its own."""
     sixdgs_train: TrainConfig = field(default_factory=TrainConfig)
@@ -96,6 +104,8 @@ class TrainedSubmap:
         self.pipeline.to(cfg.device)
         self.prepared: dict = {}
         """The estimators' state for this submap (`reloc.pose.estimator.prepared`)."""
+        self.cache_dir: Path | None = run.parent
+        """Where estimators save what they build for this run (beside its checkpoints)."""
         self._references: OrderedDict[str, Reference] = OrderedDict()
 
     @torch.no_grad()
@@ -216,24 +226,31 @@ def evaluate(
     cfg: EvalConfig = EvalConfig(),
     queries_file: Path | None = None,
     variants: list[str] | None = None,
-    submaps: TrainedSubmaps | None = None,
+    submaps: TrainedSubmaps | IdealSubmaps | None = None,
 ) -> list[dict]:
     """Run (or resume) the evaluation; returns every record of `out/results.jsonl`. `retrieval`:
     the retrieval file (None with `cfg.retrieval == "oracle"`). `submaps`: the loaded runs to use
-    (and share with `render_panels`), by default loaded from `run_folders`."""
+    (and share with `render_panels`), by default loaded from `run_folders` (with `cfg.map ==
+    "ideal"`: the world's renderer, `run_folders` unused)."""
     if (retrieval is None) != (cfg.retrieval == "oracle"):
         raise ValueError(
             "--retrieval FILE (reloc-retrieve's output) is needed, and only needed, with --eval.retrieval retrieved "
             f"(given: {retrieval}, --eval.retrieval {cfg.retrieval}); the oracle's candidates come from queries.json"
         )
-    out.mkdir(parents=True, exist_ok=True)
     context = EstimatorContext(cfg)
     estimators = {m: make_estimator(m, context) for m in cfg.methods}
+    gaussian_only = [m for m, e in estimators.items() if "sixdgs" in e.config_fields]
+    if cfg.map == "ideal" and gaussian_only:
+        raise ValueError(f"--eval.map ideal has no Gaussians for {gaussian_only} (6DGS); choose other --eval.methods")
+    out.mkdir(parents=True, exist_ok=True)
     config = json.loads(json.dumps(asdict(cfg), default=str))
-    if not any("refine" in e.config_fields for e in estimators.values()):
-        del config["refine"]  # unused, so it neither splits evaluations nor refuses ones from before it existed
+    for section in ("refine", "novel_pnp"):
+        if not any(section in e.config_fields for e in estimators.values()):
+            del config[section]  # unused, so it neither splits evaluations nor refuses ones from before it existed
     if cfg.retrieval == "retrieved":
         del config["retrieval"]  # the default: evaluations from before the oracle existed resume
+    if cfg.map == "trained":
+        del config["map"]  # likewise
     source = "oracle" if retrieval is None else str(Path(retrieval).resolve())
     settings = {"map": str(Path(map_root).resolve()), "retrieval": source, "config": config}
     settings_path = out / "eval_config.json"
@@ -241,7 +258,8 @@ def evaluate(
         raise ValueError(f"{out}: holds an evaluation with other settings ({settings_path}); use another --out")
     settings_path.write_text(json.dumps(settings, indent=1))
 
-    submaps = submaps or TrainedSubmaps(map_root, run_folders, cfg)
+    if submaps is None:
+        submaps = IdealSubmaps(map_root) if cfg.map == "ideal" else TrainedSubmaps(map_root, run_folders, cfg)
     queries = {q.name: q for q in load_queries(map_root, queries_file, list(submaps.entries.values()))}
     if retrieval is None:
         relevant = {s for q in queries.values() for s in q.relevant_submaps}

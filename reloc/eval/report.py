@@ -14,7 +14,15 @@ summary.json:
                                                                     recall and median errors of the confidence
                                                                     pick per revisit type (repeat, reverse,
                                                                     crossing; "unlabelled" for queries without)
+     "hard_negatives_accepted": {VARIANT: {METHOD: {"any": share, "verified": share}}},
+                                                                    of the queries without a relevant submap, the
+                                                                    share given a pose (any) and given one the
+                                                                    map verified (confidence above 1, the
+                                                                    `PoseResult` convention); None without any
      "ms_per_candidate": {VARIANT: {METHOD: median}},
+     "view_quality": {VARIANT: {REVISIT: {"queries", "unrendered", "psnr", "ssim", "lpips", "coverage"}}},
+                                                                    the map rendered at the queries' true poses
+                                                                    (`reloc.eval.view_quality`), when computed
      "table_i": [{"method", "label", "submaps", "chamfer", "psnr", "ssim", "lpips", "gaussians"}, ...]
                                                                     only given reloc-recon's JSON
      "panels": {VARIANT: {METHOD: [png file names]}}}               only when panels were rendered
@@ -31,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from reloc.eval.pose_recall import DEFAULT_THRESHOLDS, recall, recall_best_of, select, threshold_key
+from reloc.eval.pose_recall import DEFAULT_THRESHOLDS, pick, recall, recall_best_of, select, threshold_key
 from reloc.eval.table_i import plot_psnr_vs_chamfer, plot_table_i, table_i_rows
 
 UNLABELLED = "unlabelled"
@@ -63,6 +71,7 @@ def summarise(records: list[dict], top_k: int, thresholds=DEFAULT_THRESHOLDS) ->
         "failures": {},
         "median_errors": {},
         "by_revisit": {},
+        "hard_negatives_accepted": {},
         "ms_per_candidate": {},
     }
     recalls = lambda picks: {k: recall(picks, t, a) for k, (t, a) in keys.items()}
@@ -72,6 +81,7 @@ def summarise(records: list[dict], top_k: int, thresholds=DEFAULT_THRESHOLDS) ->
         out["hard_negatives"] = max(out["hard_negatives"], len(recs) - len(pos))
         cands = [r["candidates"] for r in pos]
         picks = [select(c, "confidence") for c in cands]
+        negatives = [pick(r["candidates"], "confidence") for r in recs if not r["relevant_submaps"]]
         flat = [c for cs in cands for c in cs]
         by_revisit: dict[str, list[tuple[float | None, float | None]]] = defaultdict(list)
         for r, p in zip(pos, picks, strict=True):
@@ -87,6 +97,12 @@ def summarise(records: list[dict], top_k: int, thresholds=DEFAULT_THRESHOLDS) ->
                 kind: {"queries": len(ps), **recalls(ps), **median_errors(ps)}
                 for kind, ps in sorted(by_revisit.items())
             },
+            "hard_negatives_accepted": {
+                "any": sum(c is not None for c in negatives) / len(negatives),
+                "verified": sum(c is not None and c["confidence"] > 1.0 for c in negatives) / len(negatives),
+            }
+            if negatives
+            else None,
             "ms_per_candidate": statistics.median(ms) if ms else None,
         }
         for name, value in stats.items():
@@ -123,16 +139,18 @@ def write_csv(records: list[dict], path: Path) -> None:
 
 def plot_per_rank(records: list[dict], top_k: int, path: Path) -> None:
     """Pose-error distributions per candidate rank (like the paper's pose-error figure): one row
-    per variant, translation and rotation error per method and rank, log scale."""
+    per (variant, revisit type), translation and rotation error per method and rank, log scale."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    variants = sorted({r["variant"] for r in records})
+    positives = [r for r in records if r["relevant_submaps"]]
+    rows = sorted({(r["variant"], r.get("revisit") or UNLABELLED) for r in positives})
     methods = sorted({r["method"] for r in records})
-    fig, axes = plt.subplots(len(variants), 2, figsize=(11, 3.2 * len(variants)), squeeze=False)
-    for row, variant in enumerate(variants):
+    fig, axes = plt.subplots(max(1, len(rows)), 2, figsize=(11, 3.2 * max(1, len(rows))), squeeze=False)
+    for row, (variant, kind) in enumerate(rows):
+        group = [r for r in positives if r["variant"] == variant and (r.get("revisit") or UNLABELLED) == kind]
         for col, (key, label) in enumerate(
             (("t_err_m", "translation error (m)"), ("r_err_deg", "rotation error (deg)"))
         ):
@@ -141,11 +159,7 @@ def plot_per_rank(records: list[dict], top_k: int, path: Path) -> None:
             for m in methods:
                 for k in range(1, top_k + 1):
                     vals = [
-                        c[key]
-                        for r in records
-                        if r["variant"] == variant and r["method"] == m and r["relevant_submaps"]
-                        for c in r["candidates"]
-                        if c["rank"] == k and c["ok"]
+                        c[key] for r in group if r["method"] == m for c in r["candidates"] if c["rank"] == k and c["ok"]
                     ]
                     data.append(np.maximum(vals, 1e-3) if vals else [np.nan])
                     ticks.append(f"{m}\nrank {k}")
@@ -153,7 +167,7 @@ def plot_per_rank(records: list[dict], top_k: int, path: Path) -> None:
             ax.set_xticks(range(1, len(ticks) + 1), ticks, fontsize=7)
             ax.set_yscale("log")
             ax.set_ylabel(label)
-            ax.set_title(variant, fontsize=9)
+            ax.set_title(f"{variant}: {kind} ({len(group) // max(1, len(methods))} queries)", fontsize=9)
             for t, a in DEFAULT_THRESHOLDS:
                 ax.axhline(t if key == "t_err_m" else a, color="grey", lw=0.6, ls="--")
     fig.tight_layout()
@@ -208,6 +222,35 @@ def write_markdown(summary: dict, path: Path) -> None:
                     + " | ".join(f"{row[k]:.3f}" for k in keys)
                     + f" | {fmt(row['t_m'], '.2f')} | {fmt(row['r_deg'], '.1f')} |"
                 )
+    accepted = [(v, m, a) for v, ms in summary["hard_negatives_accepted"].items() for m, a in ms.items() if a]
+    if accepted:
+        lines += [
+            "",
+            f"## Hard negatives ({summary['hard_negatives']} queries without a relevant submap)",
+            "",
+            "The share of them each method gives a pose, and a pose the map verified (confidence above 1).",
+            "",
+            *_table_header(["variant", "method", "given a pose", "verified"]),
+            *(f"| {v} | {m} | {a['any']:.3f} | {a['verified']:.3f} |" for v, m, a in accepted),
+        ]
+    if summary.get("view_quality"):
+        lines += [
+            "",
+            "## Novel-view quality at the queries' poses",
+            "",
+            "The map rendered at each query's true pose in its most overlapping trained submap, against the",
+            "query image: PSNR and SSIM over the query's ground pixels, LPIPS over the image, coverage = the",
+            "share of ground pixels the render covers (means over the queries; no pose estimator involved).",
+            "",
+            *_table_header(["variant", "revisit", "queries", "PSNR ↑", "SSIM ↑", "LPIPS ↓", "coverage ↑"]),
+        ]
+        for variant, kinds in summary["view_quality"].items():
+            for kind, row in kinds.items():
+                rendered = row["queries"] - row["unrendered"]
+                lines.append(
+                    f"| {variant} | {kind} | {rendered}/{row['queries']} | {fmt(row['psnr'], '.2f')} | "
+                    f"{fmt(row['ssim'], '.3f')} | {fmt(row['lpips'], '.3f')} | {fmt(row['coverage'], '.3f')} |"
+                )
     lines += ["", "![pose errors per rank](pose_errors_per_rank.png)", ""]
     if summary.get("table_i"):
         lines += [
@@ -233,11 +276,19 @@ def write_markdown(summary: dict, path: Path) -> None:
 
 
 def write_outputs(
-    records: list[dict], out: Path, top_k: int, recon: dict | None = None, panels: dict | None = None
+    records: list[dict],
+    out: Path,
+    top_k: int,
+    recon: dict | None = None,
+    panels: dict | None = None,
+    view_quality: dict | None = None,
 ) -> dict:
     """Every output file; `recon`: reloc-recon's JSON (adds Table I and PSNR vs Chamfer);
-    `panels`: `{variant: {method: [file names under out/panels]}}` from `render_panels`."""
+    `panels`: `{variant: {method: [file names under out/panels]}}` from `render_panels`;
+    `view_quality`: `reloc.eval.view_quality.summarise_view_quality`'s summary."""
     summary = summarise(records, top_k)
+    if view_quality:
+        summary["view_quality"] = view_quality
     if recon:
         summary["table_i"] = table_i_rows(recon)
         plot_table_i(summary["table_i"], out / "table_i.png")

@@ -17,6 +17,7 @@ import torch
 from .backbone import make_backbone
 from .estimator import Candidate, PoseEstimator, PoseResult, QueryImage, TrainedSubmap, prepared
 from .features import CachingMatcher, Matcher, make_matcher
+from .novel_pnp import NovelPnPConfig, NovelReferences, build_references, estimate_pose_novel
 from .pnp import PnPConfig, estimate_pose_pnp
 from .refine import RefineConfig, refine_pose
 from .scene import GaussianScene
@@ -32,6 +33,7 @@ class EstimatorSettings(Protocol):
     train_missing: bool
     pnp: PnPConfig
     pnp_references: int
+    novel_pnp: NovelPnPConfig
     refine: RefineConfig
     device: str
 
@@ -126,6 +128,32 @@ class PnPEstimator:
         return replace(result, timings={"references": _ms(t0, t1), "pnp": _ms(t1, time.perf_counter())})
 
 
+class NovelPnPEstimator:
+    """PnP against views rendered from the candidate's map at poses a revisit could have
+    (`reloc.pose.novel_pnp`), built once per submap and saved beside its run. Confidence: the
+    inlier share of the correspondences."""
+
+    config_fields = frozenset({"novel_pnp", "pnp"})
+    prior_method = None
+
+    def __init__(self, ctx: EstimatorContext):
+        self.ctx = ctx
+
+    def prepare(self, submap: TrainedSubmap) -> NovelReferences:
+        s = self.ctx.settings
+        # The views' features are kept with them, not in the shared matcher's cache of keyframes.
+        build = lambda: build_references(submap, self.ctx.matcher().matcher, s.pnp.matcher, s.novel_pnp)
+        return prepared(submap, ("novel-pnp", s.novel_pnp, s.pnp.matcher), build)
+
+    def estimate(self, query: QueryImage, candidate: Candidate, prior: PoseResult | None = None) -> PoseResult:
+        t0 = time.perf_counter()
+        refs = self.prepare(candidate.submap)
+        t1 = time.perf_counter()
+        s = self.ctx.settings
+        result = estimate_pose_novel(query.image, query.K, refs, self.ctx.matcher(), s.novel_pnp, s.pnp)
+        return replace(result, timings={"references": _ms(t0, t1), "pnp": _ms(t1, time.perf_counter())})
+
+
 class Refined:
     """Method `base`'s pose refined by render-and-compare (`reloc.pose.refine.refine_pose`, with
     PnP's matcher and RANSAC settings). A pose its render verified gets confidence 1 + inlier share
@@ -162,12 +190,14 @@ ESTIMATORS: dict[str, Callable[[EstimatorContext], PoseEstimator]] = {
     "6dgs-improved": lambda ctx: SixDGSEstimator(ctx, "improved"),
     "6dgs-paper": lambda ctx: SixDGSEstimator(ctx, "paper"),
     "pnp": PnPEstimator,
+    "novel-pnp": NovelPnPEstimator,
     "6dgs-improved-refined": lambda ctx: Refined(ctx, "6dgs-improved"),
     "pnp-refined": lambda ctx: Refined(ctx, "pnp"),
+    "novel-pnp-refined": lambda ctx: Refined(ctx, "novel-pnp"),
 }
 """Method name -> factory of its estimator. `6dgs-<mode>`: 6DGS; `pnp`: the paper's baseline;
-`<method>-refined`: render-and-compare from that method's pose. The first three are the paper's
-comparison."""
+`novel-pnp`: PnP against views rendered at revisit poses; `<method>-refined`: render-and-compare
+from that method's pose. The first three are the paper's comparison."""
 
 
 def make_estimator(name: str, ctx: EstimatorContext) -> PoseEstimator:

@@ -20,7 +20,7 @@ import numpy as np
 from splatmap.camera import invert_rigid, rigid
 
 from .estimator import PoseResult
-from .features import Matcher, make_matcher
+from .features import Features, Matcher, make_matcher
 
 
 class Reference(NamedTuple):
@@ -202,6 +202,47 @@ def refine_pnp(
     return _result(c2w, inliers)
 
 
+def reference_correspondences(
+    query: Features, reference: Reference, features: Features, matcher: Matcher
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """`(points [N, 3] submap frame, query pixels [N, 2], descriptor matches)`: the query's
+    `Features` matched to a reference's (`features`, extracted from `reference.image`), each matched
+    reference keypoint with valid depth lifted to the submap frame."""
+    if reference.depth.shape != reference.image.shape[:2]:
+        raise ValueError(
+            f"reference depth {reference.depth.shape} does not match its image {reference.image.shape[:2]}"
+        )
+    pairs = matcher.match(query, features)
+    points, valid = lift_keypoints(
+        features.keypoints[pairs[:, 1]],
+        reference.depth,
+        np.asarray(reference.K, np.float64),
+        np.asarray(reference.c2w_cv, np.float64),
+    )
+    return points[valid], query.keypoints[pairs[valid, 0]], len(pairs)
+
+
+def solve_pooled(
+    query: Features,
+    references: Sequence[tuple[Reference, Features]],
+    K: np.ndarray,
+    config: PnPConfig,
+    matcher: Matcher,
+) -> PoseResult:
+    """One RANSAC PnP (`solve_pnp`) over the correspondences of the query with every reference
+    (`reference_correspondences`), all in one submap frame."""
+    pts3d, pts2d, n_matches, n_corr = [], [], [], []
+    for ref, feats in references:
+        points, pixels, matches = reference_correspondences(query, ref, feats, matcher)
+        pts3d.append(points)
+        pts2d.append(pixels)
+        n_matches.append(matches)
+        n_corr.append(len(points))
+    points = np.concatenate(pts3d) if pts3d else np.zeros((0, 3))
+    pixels = np.concatenate(pts2d) if pts2d else np.zeros((0, 2))
+    return solve_pnp(points, pixels, K, config, n_matches, n_corr)
+
+
 def estimate_pose_pnp(
     query_image: np.ndarray,
     K_query: np.ndarray,
@@ -216,21 +257,6 @@ def estimate_pose_pnp(
     lifted to the submap frame; all references' correspondences are pooled into one RANSAC PnP.
     `matcher` overrides `config.matcher` (e.g. to reuse a loaded learned model)."""
     matcher = matcher if matcher is not None else make_matcher(config.matcher, **config.matcher_kwargs)
-    q = matcher.extract(query_image)
-    pts3d, pts2d, n_matches, n_corr = [], [], [], []
-    for ref in references:
-        ref = Reference(*ref)
-        if ref.depth.shape != ref.image.shape[:2]:
-            raise ValueError(f"reference depth {ref.depth.shape} does not match its image {ref.image.shape[:2]}")
-        r = matcher.extract(ref.image)
-        pairs = matcher.match(q, r)
-        points, valid = lift_keypoints(
-            r.keypoints[pairs[:, 1]], ref.depth, np.asarray(ref.K, np.float64), np.asarray(ref.c2w_cv, np.float64)
-        )
-        pts3d.append(points[valid])
-        pts2d.append(q.keypoints[pairs[valid, 0]])
-        n_matches.append(len(pairs))
-        n_corr.append(int(valid.sum()))
-    points = np.concatenate(pts3d) if pts3d else np.zeros((0, 3))
-    pixels = np.concatenate(pts2d) if pts2d else np.zeros((0, 2))
-    return solve_pnp(points, pixels, K_query, config, n_matches, n_corr)
+    refs = [Reference(*ref) for ref in references]
+    pairs = [(ref, matcher.extract(ref.image)) for ref in refs]
+    return solve_pooled(matcher.extract(query_image), pairs, K_query, config, matcher)

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import typing
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from reloc.world.albedo import AlbedoConfig
 from reloc.world.boulders import BoulderConfig
@@ -119,3 +122,32 @@ PRESETS: dict[str, tuple[str, WorldConfig]] = {
 def to_dict(cfg: WorldConfig) -> dict:
     """JSON-ready dict of a config (for the manifest)."""
     return dataclasses.asdict(cfg)
+
+
+def _tuples(value):
+    """JSON lists back to the tuples the configs hold."""
+    return tuple(_tuples(v) for v in value) if isinstance(value, list) else value
+
+
+def from_dict(cls: type, data: dict, where: str = "config"):
+    """The config `cls` (a dataclass, nested ones included) that `to_dict` wrote as `data`; a key
+    the config does not have is an error naming it (`where`: what `data` came from)."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ValueError(f"{where}: {cls.__name__} has no fields {unknown}; the world was written by another version")
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for name, value in data.items():
+        kind = hints[name]
+        nested = dataclasses.is_dataclass(kind) and isinstance(value, dict)
+        kwargs[name] = from_dict(kind, value, f"{where}.{name}") if nested else _tuples(value)
+    return cls(**kwargs)
+
+
+def world_config(world: Path) -> WorldConfig:
+    """The config a generated world was made with (its manifest.json)."""
+    path = Path(world) / "manifest.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no manifest; only worlds written by reloc-synth have their config")
+    return from_dict(WorldConfig, json.loads(path.read_text())["config"], str(path))
