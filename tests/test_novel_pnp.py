@@ -6,7 +6,7 @@ of a same-heading repeat pass land on the ideal map."""
 from __future__ import annotations
 
 import dataclasses
-import math
+import json
 
 import numpy as np
 import pytest
@@ -16,6 +16,7 @@ from reloc.eval.localize import EvalConfig, evaluate
 from reloc.eval.report import summarise
 from reloc.pose.features import Features
 from reloc.pose.novel_pnp import NovelPnPConfig, NovelReferences, below_horizon, sample_reference_poses
+from reloc.pose.pnp import PnPConfig
 from reloc.world.config import world_config
 from reloc.world.generate import build_terrain, world_rngs
 from splatmap.camera import c2w_cv_from_gl, rotation_angle_deg
@@ -130,21 +131,24 @@ def test_repeat_queries_land_on_the_ideal_map(small_world, tmp_path):
     """With the world's own renderer as the map and oracle retrieval, novel-view PnP and its
     refinement place most same-heading repeat queries (1.5 m beside the mapping pass, and those past
     a submap's end that still overlap it) within (0.5 m, 2 degrees); every query gets a record, a
-    failure counted against recall. (Views every 4 m here, 4 headings, to keep the test short.)"""
+    failure counted against recall. (The repeat queries only, views every 4 m and 4 headings, 512
+    keypoints per image, to keep the test short.)"""
+    meta = json.loads((small_world / "queries.json").read_text())
+    meta["queries"] = [q for q in meta["queries"] if q.get("revisit") == "repeat"]
+    (tmp_path / "queries.json").write_text(json.dumps(meta))
     cfg = EvalConfig(
         methods=("novel-pnp", "novel-pnp-refined"),
         retrieval="oracle",
         map="ideal",
         top_k=1,
-        novel_pnp=NovelPnPConfig(spacing_m=4.0, lateral_m=(-1.5, 1.5), headings=4),
+        novel_pnp=NovelPnPConfig(spacing_m=4.0, lateral_m=(-1.5, 1.5), headings=4, views_matched=2),
+        pnp=PnPConfig(matcher_kwargs={"max_keypoints": 512}),
     )
-    submaps = IdealSubmaps(small_world)
-    records = evaluate(small_world, None, [], tmp_path / "out", cfg, submaps=submaps)
-    repeats = [r for r in records if r["revisit"] == "repeat" and r["relevant_submaps"]]
-    assert {r["variant"] for r in records} == {IDEAL} and repeats
+    records = evaluate(
+        small_world, None, [], tmp_path / "out", cfg, tmp_path / "queries.json", submaps=IdealSubmaps(small_world)
+    )
+    assert {r["variant"] for r in records} == {IDEAL}
+    assert len(records) == 2 * len(meta["queries"]) > 0 and {r["revisit"] for r in records} == {"repeat"}
     summary = summarise(records, top_k=1, thresholds=((0.5, 2.0),))
     for method in cfg.methods:
         assert summary["by_revisit"][IDEAL][method]["repeat"]["0.5m_2deg"] >= 0.5, method
-    assert math.isclose(
-        sum(k["queries"] for k in summary["by_revisit"][IDEAL]["novel-pnp"].values()), summary["queries"]
-    )
