@@ -19,8 +19,8 @@ import numpy as np
 from PIL import Image
 
 from reloc.pose.pnp import Reference
-from reloc.world.config import world_config
-from reloc.world.terrain_view import TerrainRenderer, terrain_renderer
+from reloc.world.config import WorldConfig, world_config
+from reloc.world.terrain_view import terrain_renderer
 from splatmap.camera import c2w_cv_from_gl
 from splatmap.mapdata import SubmapEntry, load_map
 from splatmap.submap import load_submap
@@ -41,11 +41,12 @@ class IdealSubmap:
     cache_dir: Path | None = None
     """Nothing is saved: the ideal map renders in milliseconds."""
 
-    def __init__(self, entry: SubmapEntry, renderer: TerrainRenderer):
+    def __init__(self, entry: SubmapEntry, world: WorldConfig):
         self.entry, self.run = entry, entry.path / "transforms.json"
         self.prepared: dict[Hashable, Any] = {}
-        self._render = renderer
         self._keyframes = {kf.name: kf for kf in load_submap(entry.path, check_images=False).keyframes}
+        centres = [(entry.T_world_submap @ kf.c2w_gl)[:2, 3] for kf in self._keyframes.values()]
+        self._render = terrain_renderer(world, np.mean(centres, axis=0), RADIUS_M)
 
     def render(self, c2w_cv: np.ndarray, K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
         """`(rgb [height, width, 3] uint8, depth [height, width])` of the terrain from camera-to-submap
@@ -78,8 +79,5 @@ class IdealSubmaps:
         if variant != IDEAL or name not in self.entries:
             return None
         if name not in self._loaded:
-            entry = self.entries[name]
-            centres = [(entry.T_world_submap @ kf.c2w_gl)[:2, 3] for kf in load_submap(entry.path).keyframes]
-            renderer = terrain_renderer(self.world, np.mean(centres, axis=0), RADIUS_M)
-            self._loaded[name] = IdealSubmap(entry, renderer)
+            self._loaded[name] = IdealSubmap(self.entries[name], self.world)
         return self._loaded[name]

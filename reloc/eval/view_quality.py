@@ -82,10 +82,9 @@ def view_quality(queries: Iterable[Query], submaps, variants: list[str], out: Pa
     with open(path, "a") as sink, Progress() as bar:
         task = bar.add_task("rendering at the queries' poses", total=len(todo))
         for variant, q in todo:
-            name = next((s for s in q.relevant_submaps if submaps.get(s, variant) is not None), None)
-            row = _record(variant, q, name)
-            if name is not None:
-                sm = submaps.get(name, variant)
+            sm = next((m for s in q.relevant_submaps if (m := submaps.get(s, variant)) is not None), None)
+            row = _record(variant, q, None if sm is None else sm.entry.name)
+            if sm is not None:
                 image = np.asarray(Image.open(q.image_path).convert("RGB"))
                 c2w_cv = invert_rigid(sm.entry.T_world_submap) @ c2w_cv_from_gl(q.c2w_gl_world)
                 h, w = image.shape[:2]

@@ -73,6 +73,8 @@ class TrainedSubmap(Protocol):
     """The checkpoint's training step."""
     prepared: dict[Hashable, Any]
     """Estimators' per-submap state (`prepared`), by key."""
+    cache_dir: Path | None
+    """Where estimators save what they build for this submap (None: kept in memory only)."""
 
     def render(self, c2w_cv: np.ndarray, K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
         """`(rgb [height, width, 3] uint8, depth [height, width] z-depth in metres, 0 = untrusted)`

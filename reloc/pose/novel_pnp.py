@@ -15,9 +15,10 @@ below the horizon are dropped (the map has a hole there). Views, depths and thei
 built once per submap and saved beside the run (`cache_dir`), as the keyframe references are.
 
 A query is matched against the `views_matched` views its local features vote for (every query
-descriptor votes for the view holding its nearest reference descriptor), with LightGlue, and the
-correspondences of those views (their keypoints lifted by the rendered depth) go into one RANSAC
-PnP. `novel-pnp-refined` then refines the pose by render-and-compare (`reloc.pose.refine`).
+descriptor votes for the view holding its nearest reference descriptor), with LightGlue; each
+view's correspondences (its keypoints lifted by the rendered depth) get their own RANSAC PnP and
+the solve with most inliers is kept. `novel-pnp-refined` then refines the pose by
+render-and-compare (`reloc.pose.refine`).
 
 Frames: submap frame in metres, `up` its vertical (+z in the synthetic worlds and in
 gravity-aligned odometry); cameras `c2w_cv` camera-to-submap in OpenCV axes; pixel centres at +0.5.
@@ -289,11 +290,10 @@ def build_references(
         "step": submap.step,
         "size": [width, height],
     }
-    cache_dir = getattr(submap, "cache_dir", None)
     path = None
-    if cache_dir is not None:
+    if submap.cache_dir is not None:
         digest = hashlib.blake2b(json.dumps(key, sort_keys=True).encode(), digest_size=6).hexdigest()
-        path = Path(cache_dir) / f"novel_views_{digest}.npz"
+        path = Path(submap.cache_dir) / f"novel_views_{digest}.npz"
         cached = NovelReferences.load(path, key)
         if cached is not None:
             return cached
