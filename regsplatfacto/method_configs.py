@@ -32,6 +32,7 @@ from regsplatfacto.data.dataparser import MetricSubmapDataParserConfig
 from regsplatfacto.data.dataset import RegDatamanagerConfig
 from regsplatfacto.fused import FusedAdamOptimizerConfig
 from regsplatfacto.model import RegSplatfactoModelConfig
+from regsplatfacto.upstream import ResumingTrainer
 
 # torch >= 2.6 loads checkpoints with weights_only=True; nerfstudio pickles numpy scalars in its
 # optimiser state (nerfstudio#3683), which ns-viewer, ns-export and --load-dir then refuse.
@@ -80,6 +81,7 @@ def _method(name: str, description: str, steps: int, lidar_init: bool, mvs: bool
         output_depth_during_training=mvs or chamfer,
     )
     config = TrainerConfig(
+        _target=ResumingTrainer,  # resumes as if never stopped; writes progress.json
         method_name=name,
         steps_per_eval_image=100,
         steps_per_eval_batch=0,

@@ -11,8 +11,10 @@ privates only through this module.
 - gsplat: `SyncFreeDefaultStrategy` (`DefaultStrategy._update_state`, `_grow_gs`) and
   `rasterize_to_pixels` (`gsplat.cuda._wrapper`).
 - nerfstudio: `SplatfactoBase` (splatfacto's `populate_modules` seeding, `get_outputs`,
-  `k_nearest_sklearn`, `_get_downscale_factor`, `_get_background_color`, `_apply_bilateral_grid`),
-  `offline_lpips` and `PriorCachingDatamanager` (`FullImageDatamanager._load_images`).
+  `k_nearest_sklearn`, `_get_downscale_factor`, `_get_background_color`, `_apply_bilateral_grid`,
+  and the strategy statistics a checkpoint leaves out), `offline_lpips`, `PriorCachingDatamanager`
+  (`FullImageDatamanager._load_images` and its camera sampler's state) and `ResumingTrainer`
+  (`Trainer._load_checkpoint`, and `train`'s step count on a resumed run).
 
 Not here: `MetricSubmap._generate_dataparser_outputs` (regsplatfacto/data/dataparser.py) implements the
 abstract method that nerfstudio's `DataParser` asks every dataparser to implement, its documented
@@ -23,7 +25,12 @@ from __future__ import annotations
 
 import contextlib
 import importlib.metadata
+import json
+import os
+import random
+import time
 from dataclasses import dataclass, fields
+from pathlib import Path
 from typing import Any
 
 SUPPORTED = {"gsplat": "1.4.0", "nerfstudio": "1.1.5"}
@@ -54,7 +61,10 @@ import torch
 from gsplat.strategy import DefaultStrategy
 from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatamanager
+from nerfstudio.engine.optimizers import Optimizers
+from nerfstudio.engine.trainer import Trainer
 from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel
+from nerfstudio.utils.rich_utils import CONSOLE
 from scipy.spatial import cKDTree
 from torch import Tensor
 
@@ -217,6 +227,21 @@ class SplatfactoBase(SplatfactoModel):
             dc = RGB2SH(rgb) if self.config.sh_degree > 0 else torch.logit(rgb, eps=1e-10)
             self.gauss_params["features_dc"].data.copy_(dc)
 
+    def get_extra_state(self) -> dict:
+        """What resuming needs beyond the parameters, saved in every nerfstudio checkpoint (torch's
+        extra-state hook): the strategy's running statistics, which splatfacto 1.1.5 keeps out of its
+        state dict (a resumed run would densify from a half-interval's statistics), and the random
+        generators' states at the save (`random_states`; `ResumingTrainer` restores them)."""
+        return {"strategy_state": dict(self.strategy_state), "rng": random_states()}
+
+    def set_extra_state(self, state: dict) -> None:
+        """Takes the statistics back onto the model's device; the generators' states wait in
+        `saved_random_states` for `ResumingTrainer` (loading a checkpoint for evaluation must not
+        reseed the process)."""
+        stats = state["strategy_state"]
+        self.strategy_state.update({k: v.to(self.device) if isinstance(v, Tensor) else v for k, v in stats.items()})
+        self.saved_random_states = state["rng"]
+
     def k_nearest_sklearn(self, x: torch.Tensor, k: int):
         """splatfacto's initial-scale neighbours (`populate_modules` calls this with k = 3), by
         scipy's KD-tree (exact, like scikit-learn's, faster here, and scikit-learn is not a
@@ -297,9 +322,28 @@ class SplatfactoBase(SplatfactoModel):
 
 
 class PriorCachingDatamanager(FullImageDatamanager):
-    """`FullImageDatamanager` that moves a batch's `device_keys` to the model's device with its image."""
+    """`FullImageDatamanager` that moves a batch's `device_keys` to the model's device with its
+    image, and whose checkpoints carry its camera sampler's state."""
 
     device_keys: tuple[str, ...] = ()
+
+    def get_extra_state(self) -> dict:
+        """nerfstudio 1.1.5's `FullImageDatamanager` draws training views without replacement from
+        `train_unseen_cameras`, reshuffled by its private `random_generator` when exhausted; neither
+        is in its state dict, so a resumed run would see other views in another order."""
+        sampler = getattr(self, "random_generator", None)
+        return {
+            "train_unseen_cameras": list(self.train_unseen_cameras),
+            "eval_unseen_cameras": list(self.eval_unseen_cameras),
+            "random_generator": None if sampler is None else sampler.getstate(),
+        }
+
+    def set_extra_state(self, state: dict) -> None:
+        self.train_unseen_cameras = list(state["train_unseen_cameras"])
+        self.eval_unseen_cameras = list(state["eval_unseen_cameras"])
+        if state["random_generator"] is not None:
+            self.random_generator = random.Random()
+            self.random_generator.setstate(state["random_generator"])
 
     def _load_images(self, split, cache_images_device):
         """nerfstudio 1.1.5's `FullImageDatamanager._load_images` (the cache `cached_train` and
@@ -313,3 +357,130 @@ class PriorCachingDatamanager(FullImageDatamanager):
                     if key in d:
                         d[key] = d[key].to(self.device)
         return data
+
+
+def random_states() -> dict:
+    """The global generators a training step draws from (torch's CPU and CUDA, Python's, NumPy's),
+    as types a `weights_only` torch.load accepts."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    return {
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None,
+        "python": random.getstate(),
+        "numpy": (kind, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, cached),
+    }
+
+
+def set_random_states(states: dict) -> None:
+    """Restore what `random_states` returned."""
+    torch.set_rng_state(states["torch"])
+    if states["cuda"] is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(states["cuda"])
+    random.setstate(states["python"])
+    kind, keys, pos, has_gauss, cached = states["numpy"]
+    np.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
+
+
+def rebind_optimizers(params: torch.nn.ParameterDict, optimizers: Optimizers) -> None:
+    """Point each optimiser of `optimizers` named after a parameter of `params` at that parameter,
+    with the state it holds for its old one.
+
+    nerfstudio 1.1.5's Trainer builds the optimisers before it loads a checkpoint, and splatfacto's
+    `load_state_dict` replaces every Gaussian parameter with a new tensor of the checkpoint's size:
+    the optimisers then step the initial Gaussians, and the first densification after resuming
+    fails on their size (gsplat's `_update_param_with_optimizer` indexes the optimiser's tensor).
+    """
+    for name, param in params.items():
+        optimizer = optimizers.optimizers.get(name)
+        if optimizer is None:
+            continue
+        for group in optimizer.param_groups:
+            (old,) = group["params"]
+            if old is param:
+                continue
+            state = optimizer.state.pop(old, {})
+            for key, value in state.items():
+                if isinstance(value, Tensor) and value.dim() and value.shape != param.shape:
+                    raise RuntimeError(
+                        f"optimizer state {name}.{key} is {tuple(value.shape)}, the parameter {tuple(param.shape)}"
+                    )
+            group["params"] = [param]
+            if state:
+                optimizer.state[param] = state
+
+
+PROGRESS_FILE = "progress.json"
+"""Written by `ResumingTrainer` into the run folder while it trains (docs/data_format.md)."""
+
+
+class ResumingTrainer(Trainer):
+    """nerfstudio 1.1.5's Trainer, with resuming that reproduces an uninterrupted run and a progress
+    file for schedulers (`reloc-train`).
+
+    - `--load-dir`: after nerfstudio's `_load_checkpoint`, the optimisers are rebound to the loaded
+      Gaussians (`rebind_optimizers`) and the random generators restored to their states at the
+      save (`SplatfactoBase.get_extra_state`), so that the run continues as if never stopped.
+    - `max_num_iterations` is the run's total: resumed after step k, it trains the steps left
+      (nerfstudio's loop trains `max_num_iterations` more, past the schedule's end).
+    - `PROGRESS_FILE` in the run folder, at most once a second and at the end: `{"step": steps done,
+      "steps", "ms_per_iter" (since the last write), "ms_per_iter_mean" (over this process's steps),
+      "gaussians", "peak_memory_mb" (CUDA; null on a CPU), "pid", "time"}`.
+    """
+
+    progress_every_s: float = 1.0
+
+    def _load_checkpoint(self) -> None:
+        super()._load_checkpoint()
+        if self.config.load_dir is None and self.config.load_checkpoint is None:
+            return
+        model = self.pipeline.model
+        rebind_optimizers(model.gauss_params, self.optimizers)
+        saved = getattr(model, "saved_random_states", None)
+        if saved is None:
+            CONSOLE.print("[yellow]the checkpoint holds no random states (an older one): the resumed run will differ")
+        else:
+            set_random_states(saved)
+
+    def train(self) -> None:
+        total = self.config.max_num_iterations
+        if self._start_step >= total:
+            CONSOLE.print(f"already trained: the checkpoint is at step {self._start_step - 1} of {total}")
+            return
+        self._total_steps = total
+        self.config.max_num_iterations = total - self._start_step
+        self._progress = self._started = (time.perf_counter(), self._start_step, 0.0)
+        try:
+            super().train()
+        finally:
+            self.config.max_num_iterations = total
+        self._write_progress(self.step, force=True)
+
+    def train_iteration(self, step: int):
+        out = super().train_iteration(step)
+        self._write_progress(step)
+        return out
+
+    def _write_progress(self, step: int, force: bool = False) -> None:
+        now = time.perf_counter()
+        since, since_step, last_ms = self._progress
+        if not force and now - since < self.progress_every_s:
+            return
+        done = step + 1
+        ms = 1000 * (now - since) / (done - since_step) if done > since_step else last_ms
+        self._progress = (now, done, ms)
+        record = {
+            "step": done,
+            "steps": self._total_steps,
+            "ms_per_iter": round(ms, 2),
+            "ms_per_iter_mean": round(1000 * (now - self._started[0]) / max(done - self._started[1], 1), 2),
+            "gaussians": int(self.pipeline.model.num_points),
+            "peak_memory_mb": round(torch.cuda.max_memory_allocated() / 2**20, 1)
+            if torch.cuda.is_initialized()
+            else None,
+            "pid": os.getpid(),
+            "time": time.time(),
+        }
+        path = Path(self.base_dir) / PROGRESS_FILE
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(record))
+        os.replace(tmp, path)

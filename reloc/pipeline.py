@@ -1,8 +1,9 @@
 """The pipeline's stages as library functions, one per stage, each with its dataclass config and
-files between them (docs/architecture.md): `synth`, `validate`, `mvs`, `train`, `recon`, `index`,
-`retrieve`, `evaluate`, `sixdgs`. The `reloc-*` commands are thin wrappers over them (same options:
-the configs here), and `reloc-demo` chains them in one process; only `train` starts a process
-(nerfstudio's `ns-train`).
+files between them (docs/architecture.md): `synth`, `validate`, `mvs`, `recon`, `index`,
+`retrieve`, `evaluate`, `sixdgs`, and `TrainStage`, one `ns-train` run's arguments. The `reloc-*`
+commands are thin wrappers over them (same options: the configs here), and `reloc-demo` chains them
+in one process; training, `reloc.train.map.train_map` (`reloc-train`), runs each (submap, method)
+in a process of its own.
 
 Every stage starts from the random state of a fresh process (`fresh_random_state`), so a stage
 gives the same outputs whether it runs alone or after others in one process.
@@ -11,8 +12,6 @@ gives the same outputs whether it runs alone or after others in one process.
 from __future__ import annotations
 
 import json
-import shutil
-import subprocess
 import sys
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -221,10 +220,24 @@ class TrainStage:
     """Runs are written to OUTPUT_DIR/<submap>/<method>/<timestamp>/."""
     schedule: Schedule
     device: Literal["cpu", "cuda"] = "cpu"
+    timestamp: str | None = None
+    """The run folder's name (default: ns-train's, the time it starts)."""
+    steps_per_save: int | None = None
+    """Steps between checkpoints (default: the method's, 2,000)."""
+    seed: int | None = None
+    """ns-train's --machine.seed (default: its own, 42)."""
+    load_dir: Path | None = None
+    """Resume from the latest checkpoint in this folder (a run's nerfstudio_models/)."""
 
 
 def ns_train_argv(cfg: TrainStage) -> list[str]:
     """ns-train's arguments (after the program name) for `cfg`."""
+    options = {
+        "--timestamp": cfg.timestamp,
+        "--steps-per-save": cfg.steps_per_save,
+        "--machine.seed": cfg.seed,
+        "--load-dir": cfg.load_dir,
+    }
     return [
         cfg.method,
         "--output-dir",
@@ -232,6 +245,7 @@ def ns_train_argv(cfg: TrainStage) -> list[str]:
         "--machine.device-type",
         cfg.device,
         *cfg.schedule.ns_train_args(),
+        *(arg for flag, value in options.items() if value is not None for arg in (flag, str(value))),
         "metric-submap",
         "--data",
         str(cfg.data),
@@ -242,29 +256,6 @@ def latest_run(output_dir: Path, submap: str, method: str) -> Path | None:
     """config.yml of the latest run of `method` on `submap` under `output_dir` with a checkpoint, or None."""
     done = sorted((output_dir / submap / method).glob("*/nerfstudio_models/*.ckpt"))
     return done[-1].parents[1] / "config.yml" if done else None
-
-
-def _console_script(name: str) -> str:
-    """The console script `name` of this environment."""
-    here = Path(sys.executable).parent / name
-    found = str(here) if here.is_file() else shutil.which(name)
-    if found is None:
-        raise StageError(
-            f"`{name}` is not installed next to {sys.executable} nor on PATH; install the package "
-            "(scripts/setup_env.sh)"
-        )
-    return found
-
-
-def train(cfg: TrainStage) -> Path:
-    """Train with nerfstudio's `ns-train`, in its own process (its trainer owns the process: logging,
-    signals, its seed); returns the run's config.yml."""
-    argv = [_console_script("ns-train"), *ns_train_argv(cfg)]
-    rc = subprocess.run(argv, check=False).returncode
-    run = latest_run(cfg.output_dir, cfg.data.name, cfg.method)
-    if rc != 0 or run is None:
-        raise StageError(f"ns-train failed (exit {rc}, no checkpoint under {cfg.output_dir}): {' '.join(argv)}")
-    return run
 
 
 def check_methods(methods: list[str]) -> None:

@@ -5,17 +5,21 @@ accepted by ns-train's own parser; the named profiles give the demo's settings."
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import tyro
 
 from reloc.cli.config_file import ConfigFileError, cli, config_args
 from reloc.cli.demo import DemoCommand, eval_config, train_stage
 from reloc.eval.localize import EvalConfig
-from reloc.pipeline import EvalStage, ns_train_argv
+from reloc.pipeline import EvalStage
 from reloc.pose.sixdgs import SixDGSConfig
 from reloc.presets import PROFILES, Schedule
+from reloc.train.map import plan
+from reloc.train.worker import Placement, attempt_spec
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 EVAL_REQUIRED = ["--map", "m", "--retrieval", "r.json", "--runs", "runs", "--out", "o"]
@@ -77,13 +81,18 @@ def test_demo_configs_give_commands_their_stages_accept(name, tmp_path):
     cmd = cli(DemoCommand, "", ["--config", str(CONFIGS / "demo" / name)])
     assert cmd != DemoCommand(), f"{name} changes nothing"
     steps = cmd.settings().schedule.steps
-    for method in cmd.methods:
-        trainer = _ns_train_config(
-            ns_train_argv(train_stage(cmd, method, tmp_path / "submap", tmp_path / "runs", "cpu"))
-        )
-        assert trainer.method_name == method and trainer.max_num_iterations == steps
+    (tmp_path / "submap").mkdir()
+    (tmp_path / "submap" / "transforms.json").write_text("{}")  # plan() reads map.json only
+    submap = {"name": "submap", "path": "submap", "T_world_submap": np.eye(4).tolist()}
+    (tmp_path / "map.json").write_text(json.dumps({"submaps": [submap]}))
+    jobs = plan(train_stage(cmd, tmp_path, ["submap"], tmp_path / "runs", "cpu"))
+    assert [j.method for j in jobs] == cmd.methods
+    for job in jobs:  # the arguments reloc-train's worker gives ns-train
+        trainer = _ns_train_config(attempt_spec(job, Placement("cpu", 1))["ns_train"])
+        assert trainer.method_name == job.method and trainer.max_num_iterations == steps
+        assert (trainer.timestamp, trainer.steps_per_save) == (job.tag, job.steps_per_save)
         model = trainer.pipeline.model
-        assert trainer.pipeline.datamanager.dataparser.data == tmp_path / "submap"
+        assert trainer.pipeline.datamanager.dataparser.data == (tmp_path / "submap").resolve()
         if cmd.profile == "cpu":
             assert (model.chamfer_start, model.chamfer_end) == (steps // 10, 2 * steps // 5)
         else:  # the paper's ramp, 2k → 8k
@@ -91,6 +100,7 @@ def test_demo_configs_give_commands_their_stages_accept(name, tmp_path):
     e = eval_config(cmd, "cpu")
     assert e.top_k == cmd.top_k and e.train_missing and e.sixdgs_train.steps == cmd.settings().sixdgs_train.steps
     assert (e.sixdgs == SixDGSConfig()) == (cmd.profile == "paper")
+    assert all(j.sixdgs == e.sixdgs and j.sixdgs_train == e.sixdgs_train for j in jobs)  # the modules eval loads
 
 
 # The demo's ns-train and reloc-eval options before the profiles existed (its `train_args(steps,

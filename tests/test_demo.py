@@ -55,16 +55,15 @@ def test_unknown_method_fails_before_any_stage(tmp_path):
     assert not out.exists()
 
 
-@pytest.mark.timeout(1200)  # ~300 s idle, the shared trainings included when this worker runs them
-def test_demo_end_to_end(shared_runs, tiny_world, tmp_path, monkeypatch, capsys):
-    """The photometric run is the session's (copied in, so its training is skipped); the full method
-    trains here, on the MVS priors the demo's own `mvs` stage writes, so every stage chains (40
-    steps: after 20, no Gaussian is opaque enough yet to cast 6DGS rays)."""
+@pytest.mark.timeout(1200)
+def test_demo_end_to_end(tiny_world, tmp_path, monkeypatch, capsys):
+    """Every stage chains: the full method trains on the MVS priors the demo's own `mvs` stage
+    writes, beside the LiDAR-seeded photometric variant, both at once through `reloc-train` (40
+    steps: after 20, no Gaussian is opaque enough yet to cast 6DGS rays; the photometric baseline's
+    random seeds need more)."""
     world = tmp_path / "world"
     shutil.copytree(tiny_world, world)  # no MVS priors yet
     out = tmp_path / "demo"
-    photo = shared_runs[1]["regsplatfacto-photo"].parent
-    shutil.copytree(photo, out / "runs" / "submap_001" / "regsplatfacto-photo" / photo.name)
     args = [
         "--out",
         str(out),
@@ -72,6 +71,9 @@ def test_demo_end_to_end(shared_runs, tiny_world, tmp_path, monkeypatch, capsys)
         str(world),
         "--submaps",
         "submap_001",
+        "--methods",
+        "regsplatfacto-lidar",
+        "regsplatfacto",
         "--steps",
         "40",
         "--sixdgs-steps",
@@ -84,20 +86,23 @@ def test_demo_end_to_end(shared_runs, tiny_world, tmp_path, monkeypatch, capsys)
     assert set(record["stage_seconds"]) == {
         "validate",
         "mvs",
-        "train regsplatfacto submap_001",
+        "train",
         "recon",
         "index",
         "retrieve",
         "eval",
     }
     assert (world / "submap_001" / "mvs").is_dir()
+    index = json.loads((out / "runs" / "index.json").read_text())
+    assert [r["status"] for r in index["runs"].values()] == ["done", "done"] and index["device"] == "cpu"
+    assert all((out / "runs" / r["sixdgs"]).is_file() for r in index["runs"].values())
     (trained,) = (out / "runs" / "submap_001" / "regsplatfacto").glob("*/nerfstudio_models/step-000000039.ckpt")
     all_queries = json.loads((world / "queries.json").read_text())["queries"]
     expected = [q["name"] for q in all_queries if "submap_001" in q["relevant_submaps"]]
     summary = json.loads((out / "eval" / "summary.json").read_text())
     assert summary["queries"] == len(expected) == record["eval_queries"] > 0
-    assert set(summary["recall"]) == {"regsplatfacto", "regsplatfacto-photo"}
-    assert [r["method"] for r in summary["table_i"]] == ["regsplatfacto-photo", "regsplatfacto"]
+    assert set(summary["recall"]) == {"regsplatfacto", "regsplatfacto-lidar"}
+    assert [r["method"] for r in summary["table_i"]] == ["regsplatfacto-lidar", "regsplatfacto"]
     assert (out / "eval" / "report.md").is_file()
     # A rerun, through the command: every stage with outputs is skipped; only validation and the
     # (resuming) evaluation run, and the recall table is printed.
@@ -107,9 +112,7 @@ def test_demo_end_to_end(shared_runs, tiny_world, tmp_path, monkeypatch, capsys)
     demo.main()
     printed = capsys.readouterr().out
     assert set(json.loads((out / "demo.json").read_text())["stage_seconds"]) == {"validate", "eval"}
-    assert (
-        f"{len(expected)} queries, top-3 retrieved submaps" in printed and "train regsplatfacto submap_001" in printed
-    )
+    assert f"{len(expected)} queries, top-3 retrieved submaps" in printed and "train: every run" in printed
     assert json.loads((out / "eval" / "summary.json").read_text())["recall"] == summary["recall"]
 
 

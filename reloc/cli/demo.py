@@ -5,10 +5,11 @@ process (`ns-train`). A stage whose outputs exist is skipped, so a rerun resumes
 
 1. `synth` of the `small` world (or another --preset, or `--world DIR`, an existing map) and `validate`;
 2. `mvs`: plane-sweep priors for the submaps to train;
-3. `ns-train` of the photometric baseline and the full method on them (or --methods);
+3. `reloc-train` of the photometric baseline and the full method on them (or --methods), the runs
+   at once on the CPU's cores (or one after the other on a GPU), each with its 6DGS module;
 4. `recon` (Table I), `index` + `retrieve` (candidate submaps per query);
-5. `eval` (6DGS in both modes and PnP, 6DGS modules trained on the way) over the queries relevant
-   to the trained submaps; then the recall table and DIR/eval/report.md.
+5. `eval` (6DGS in both modes and PnP) over the queries relevant to the trained submaps; then the
+   recall table and DIR/eval/report.md.
 
 --profile names the training schedule and the 6DGS module (reloc/presets.py): `cpu` (default:
 CPU-sized, 300 steps) or `paper` (the paper's 20,000-step schedule and 6DGS module, for a GPU);
@@ -42,6 +43,7 @@ from reloc.cli import mvs as mvs_cli
 from reloc.cli import recon as recon_cli
 from reloc.cli import retrieve as retrieve_cli
 from reloc.cli import synth as synth_cli
+from reloc.cli import train as train_cli
 from reloc.cli import validate as validate_cli
 from reloc.eval.localize import EvalConfig
 from reloc.mvs.planesweep import PlaneSweepConfig
@@ -54,23 +56,21 @@ from reloc.pipeline import (
     RetrieveStage,
     StageError,
     SynthStage,
-    TrainStage,
     ValidateStage,
     check_methods,
     evaluate,
     index,
-    latest_run,
-    ns_train_argv,
     recon,
     retrieve,
     synth,
-    train,
     validate,
 )
 from reloc.presets import PROFILES, Profile, ProfileName
 from reloc.retrieval.descriptors import DEFAULT_DESCRIPTOR, DescriptorName
 from reloc.retrieval.index import IndexFormatError
 from reloc.retrieval.weights import MissingWeightsError, WeightsFormatError
+from reloc.train.map import TrainMapStage, plan, train_map
+from reloc.train.runs import done, read_index
 from reloc.world.config import PRESETS
 from splatmap.mapdata import load_map
 from splatmap.submap import SubmapFormatError
@@ -127,9 +127,34 @@ class DemoCommand:
         return PROFILES[self.profile].at(self.steps, self.sixdgs_steps)
 
 
-def train_stage(cmd: DemoCommand, method: str, data: Path, runs: Path, device: str) -> TrainStage:
-    """The training of one method on one submap folder, its run written under `runs`."""
-    return TrainStage(method, data, runs, cmd.settings().schedule, device)
+def train_stage(cmd: DemoCommand, world: Path, submaps: list[str], runs: Path, device: str) -> TrainMapStage:
+    """`reloc-train` of every method on `submaps`, with the profile's 6DGS modules, under `runs`: on
+    a CPU the runs share its cores, all at once (two single-threaded runs finish ~1.7x sooner than
+    the same two one after the other: a fifth of a run is nerfstudio's import, on one core)."""
+    from reloc.train.schedulers import cpu_count
+
+    runs_at_once = max(1, min(len(submaps) * len(cmd.methods), cpu_count()))
+    return TrainMapStage(
+        map=world,
+        methods=list(cmd.methods),
+        out=runs,
+        submaps=list(submaps),
+        profile=cmd.profile,
+        steps=cmd.steps,
+        sixdgs_steps=cmd.sixdgs_steps,
+        device=device,
+        jobs=runs_at_once if device == "cpu" else 1,
+    )
+
+
+def trained_runs(cfg: TrainMapStage) -> list[Path]:
+    """config.yml of every run of `cfg`, which must all be done (raises with the failures' errors)."""
+    runs = read_index(cfg.out)["runs"]
+    keys = [f"{s}/{m}" for s in cfg.submaps for m in cfg.methods]
+    failed = {k: runs[k]["error"] for k in keys if runs[k]["status"] != "done"}
+    if failed:
+        raise StageError("training failed: " + "; ".join(f"{k}: {e}" for k, e in failed.items()))
+    return [cfg.out / runs[k]["config"] for k in keys]
 
 
 def eval_config(cmd: DemoCommand, device: str) -> EvalConfig:
@@ -218,17 +243,20 @@ def run_demo(cmd: DemoCommand, console: Console) -> dict:
     mvs_cfg = MVSStage(world, submaps=submaps, out=out / "mvs.json", planesweep=PlaneSweepConfig(device=device))
     stages.run("mvs", lambda: mvs_cli.show(mvs_cli.run_with_progress(mvs_cfg, console), console), done=mvs_cfg.out)
     runs = out / "runs"
-    configs = []
-    for s in submaps:
-        for m in cmd.methods:
-            stage = train_stage(cmd, m, world / s, runs, device)
-            stages.run(
-                f"train {m} {s}",
-                lambda stage=stage: train(stage),
-                done=latest_run(runs, s, m),
-                show="$ ns-train " + " ".join(ns_train_argv(stage)),
-            )
-            configs.append(latest_run(runs, s, m))
+    train_cfg = train_stage(cmd, world, submaps, runs, device)
+    if not all(done(job) for job in plan(train_cfg)):
+        stages.run(
+            "train",
+            lambda: console.print(train_cli.summary_table(train_map(train_cfg))),
+            show=f"reloc-train --map {world} --methods {' '.join(cmd.methods)} --submaps {' '.join(submaps)} "
+            f"--out {runs} --profile {cmd.profile} --jobs {train_cfg.jobs}"
+            + (f" --steps {cmd.steps}" if cmd.steps else "")
+            + (f" --sixdgs-steps {cmd.sixdgs_steps}" if cmd.sixdgs_steps else ""),
+        )
+    else:
+        console.print(f"[dim]· train: every run under {runs} is done, skipped")
+        train_map(train_cfg)  # refreshes the index only
+    configs = trained_runs(train_cfg)
     recon_cfg = ReconStage(configs, out / "recon.json")
     stages.run("recon", lambda: console.print(recon_cli.table_i(recon(recon_cfg))), done=recon_cfg.out)
     index_cfg = IndexStage(world, cmd.descriptor, out=out / "index", device=device)

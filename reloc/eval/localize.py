@@ -5,8 +5,9 @@ keyframes with depth rendered from its Gaussians, either refined by render-and-c
 in the world frame. Records go to `results.jsonl` as they are produced, one line per (variant,
 method, query); a rerun skips what is there.
 
-Runs are nerfstudio run folders `.../<submap>/<variant>/<timestamp>/config.yml`; the latest
-timestamp of each (submap, variant) is used.
+Runs are nerfstudio run folders `.../<submap>/<variant>/<timestamp>/config.yml`: those a
+`reloc-train` index (RUNS/index.json) records as done, or elsewhere the latest timestamp of each
+(submap, variant).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from reloc.pose.pnp import PnPConfig, Reference
 from reloc.pose.refine import RefineConfig
 from reloc.pose.sixdgs import SixDGSConfig
 from reloc.pose.sixdgs_train import TrainConfig
+from reloc.train.runs import INDEX, finished_runs
 from splatmap.camera import c2w_cv_from_gl, c2w_gl_from_cv
 from splatmap.mapdata import Query, SubmapEntry, load_map, load_queries
 from splatmap.submap import load_submap
@@ -76,9 +78,13 @@ class EvalConfig:
 
 
 def find_runs(folders: list[Path]) -> dict[tuple[str, str], Path]:
-    """`{(submap, variant): config.yml}` of the latest run of each, under `folders`."""
+    """`{(submap, variant): config.yml}` under `folders`: of a `reloc-train` folder (with
+    index.json), the runs its index records as done; of any other, the latest run of each."""
     runs: dict[tuple[str, str], Path] = {}
     for folder in folders:
+        if (Path(folder) / INDEX).is_file():
+            runs.update(finished_runs(Path(folder)))
+            continue
         for cfg in sorted(Path(folder).rglob("config.yml")):
             key = (cfg.parents[2].name, cfg.parents[1].name)
             if key not in runs or cfg.parent.name > runs[key].parent.name:

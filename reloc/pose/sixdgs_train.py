@@ -67,7 +67,10 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict) -> TrainConfig:
         """The config saved in a checkpoint; settings added since it was written take their defaults."""
-        return cls(**{**d, "novel": NovelViewConfig(**d.get("novel", {}))})
+        novel = dict(d.get("novel", {}))
+        if "up" in novel:  # a list when the dict went through JSON or YAML
+            novel["up"] = tuple(novel["up"])
+        return cls(**{**d, "novel": NovelViewConfig(**novel)})
 
 
 class TrainingViews(NamedTuple):

@@ -1,0 +1,186 @@
+"""`reloc-train` on the tiny world: 3 submaps x 2 methods x 40 steps, each with its 6DGS module,
+through the local scheduler and through Ray (one local cluster, `ray.init(num_cpus=2, num_gpus=0)`).
+
+Truth: the same seed gives bit-identical Gaussians whichever scheduler trained them; in each
+scheduler one run's `ns-train` is killed (SIGKILL) after its first checkpoint, is retried, resumes
+from that checkpoint and still ends bit-identical to the other scheduler's uninterrupted run; a
+submap whose keyframe image is missing fails every attempt, is reported with its log's tail, and
+the other runs finish; a rerun starts nothing; `reloc-eval` takes only the runs the index records
+as done."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from reloc.eval.localize import find_runs
+from reloc.train.map import ScheduleChanges, TrainMapStage, plan, train_map
+from reloc.train.runs import checkpoint_step, progress
+
+METHODS = ["regsplatfacto-lidar", "regsplatfacto-chamfer-lidar"]
+"""LiDAR-seeded, so that 40 steps leave Gaussians opaque enough for 6DGS rays; neither needs MVS priors."""
+GOOD = ["submap_000", "submap_001", "submap_002"]
+STEPS = 40
+
+
+@pytest.fixture(scope="module")
+def world(tiny_world, tmp_path_factory) -> Path:
+    """The tiny world plus `submap_bad`: submap_000 with one keyframe image deleted."""
+    root = tmp_path_factory.mktemp("train_world") / "world"
+    shutil.copytree(tiny_world, root)
+    bad = root / "submap_bad"
+    shutil.copytree(root / "submap_000", bad)
+    frame = json.loads((bad / "transforms.json").read_text())["frames"][0]["file_path"]
+    (bad / frame).unlink()
+    meta = json.loads((root / "map.json").read_text())
+    meta["submaps"].append({**meta["submaps"][0], "name": "submap_bad", "path": "submap_bad"})
+    (root / "map.json").write_text(json.dumps(meta))
+    return root
+
+
+def stage(world: Path, out: Path, submaps: list[str], scheduler: str = "local") -> TrainMapStage:
+    return TrainMapStage(
+        map=world,
+        methods=METHODS,
+        out=out,
+        submaps=submaps,
+        steps=STEPS,
+        schedule=ScheduleChanges(warmup_length=10, refine_every=10, sh_degree_interval=10),
+        sixdgs_steps=3,
+        checkpoints=4,
+        scheduler=scheduler,
+        device="cpu",
+        jobs=2,
+        threads=1,
+        retries=1,
+    )
+
+
+def kill_after_checkpoint(cfg: TrainMapStage, key: str, stop: threading.Event) -> dict:
+    """In a thread: SIGKILL the `ns-train` of run `key` once it has saved a checkpoint and trained
+    past it (so that the retry must redo steps). Returns what it killed: `{"step", "checkpoint"}`."""
+    (job,) = [j for j in plan(cfg) if j.key == key]
+    killed: dict = {}
+
+    def watch() -> None:
+        while not stop.is_set():
+            record, saved = progress(job), checkpoint_step(job.run_dir)
+            if record and saved is not None and record["step"] >= saved + 3 and record["step"] < STEPS - 5:
+                os.kill(record["pid"], signal.SIGKILL)
+                killed.update(step=record["step"], checkpoint=saved)
+                return
+            time.sleep(0.05)
+
+    threading.Thread(target=watch, daemon=True).start()
+    return killed
+
+
+def gaussians(runs: Path, key: str) -> dict[str, torch.Tensor]:
+    (ckpt,) = (runs / key).glob(f"*/nerfstudio_models/step-{STEPS - 1:09d}.ckpt")
+    state = torch.load(ckpt, map_location="cpu", weights_only=False)["pipeline"]
+    return {k: v for k, v in state.items() if "gauss_params" in k}
+
+
+COMPARED = ("status", "config", "sixdgs", "steps", "gaussians")
+
+
+@pytest.fixture(scope="module")
+def local_runs(world, tmp_path_factory):
+    out = tmp_path_factory.mktemp("local") / "runs"
+    cfg = stage(world, out, [*GOOD, "submap_bad"])
+    stop = threading.Event()
+    killed = kill_after_checkpoint(cfg, "submap_001/regsplatfacto-lidar", stop)
+    start = time.perf_counter()
+    index = train_map(cfg)
+    stop.set()
+    return out, index, killed, time.perf_counter() - start
+
+
+@pytest.fixture(scope="module")
+def ray_runs(world, tmp_path_factory):
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, num_gpus=0, include_dashboard=False, log_to_driver=False)
+    try:
+        out = tmp_path_factory.mktemp("ray") / "runs"
+        cfg = stage(world, out, GOOD, scheduler="ray")
+        stop = threading.Event()
+        killed = kill_after_checkpoint(cfg, "submap_002/regsplatfacto-chamfer-lidar", stop)
+        index = train_map(cfg)
+        stop.set()
+    finally:
+        ray.shutdown()
+    return out, index, killed
+
+
+def test_local_scheduler_trains_resumes_and_reports_failures(local_runs, world):
+    out, index, killed, _ = local_runs
+    runs = index["runs"]
+    assert set(runs) == {f"{s}/{m}" for s in [*GOOD, "submap_bad"] for m in METHODS}
+    for s in GOOD:
+        for m in METHODS:
+            r = runs[f"{s}/{m}"]
+            assert r["status"] == "done", r["error"]
+            assert (out / r["config"]).is_file() and (out / r["sixdgs"]).is_file()
+            assert (out / r["sixdgs"]).with_suffix(".json").is_file()
+            assert r["gaussians"] > 0 and r["timings"]["train_s"] > 0 and r["timings"]["sixdgs_s"] > 0
+    # The killed run: retried once, resumed from the checkpoint it had saved.
+    assert killed, "the run to kill finished before it could be killed"
+    r = runs["submap_001/regsplatfacto-lidar"]
+    assert r["attempts"] == 2 and r["resumed_from_step"] == [killed["checkpoint"]]
+    assert all(runs[f"{s}/{m}"]["attempts"] == 1 for s in GOOD for m in METHODS if (s, m) != ("submap_001", METHODS[0]))
+    # The broken submap: every attempt failed, each reported with the log's tail naming the problem.
+    missing = json.loads((world / "submap_bad" / "transforms.json").read_text())["frames"][0]["file_path"]
+    for m in METHODS:
+        r = runs[f"submap_bad/{m}"]
+        assert r["status"] == "failed" and r["attempts"] == 2 and r["config"] is None
+        assert "ns-train submap_bad/" in r["error"] and f"{missing} does not exist" in r["error"]
+        assert (out / r["log"]).read_text().count("-m reloc.train.job ") == 2  # both attempts, in one log
+
+
+def test_rerun_after_completion_starts_nothing(local_runs, world):
+    out, first, _, first_s = local_runs
+    logs = {p: p.stat().st_mtime_ns for p in (out / "logs").glob("*.log")}
+    start = time.perf_counter()
+    index = train_map(stage(world, out, GOOD))
+    assert time.perf_counter() - start < 0.1 * first_s
+    assert index["runs"].keys() == first["runs"].keys()  # the failed runs, not in this call, stay recorded
+    for key, r in index["runs"].items():
+        if key.startswith("submap_bad/"):
+            assert r == first["runs"][key]
+        else:
+            assert r["status"] == "done" and r["attempts"] == 0
+            assert [r[f] for f in COMPARED + ("timings",)] == [first["runs"][key][f] for f in COMPARED + ("timings",)]
+    assert {p: p.stat().st_mtime_ns for p in logs} == logs  # no attempt wrote to a log
+
+
+def test_ray_gives_the_local_schedulers_index_and_gaussians(local_runs, ray_runs):
+    local_out, local, _, _ = local_runs
+    ray_out, ray_index, killed = ray_runs
+    assert killed, "the run to kill finished before it could be killed"
+    r = ray_index["runs"]["submap_002/regsplatfacto-chamfer-lidar"]
+    assert r["attempts"] == 2 and r["resumed_from_step"] == [killed["checkpoint"]]
+    assert ray_index["scheduler"] == "ray" and all(r["status"] == "done" for r in ray_index["runs"].values())
+    for key, r in ray_index["runs"].items():
+        assert [r[f] for f in COMPARED] == [local["runs"][key][f] for f in COMPARED], key
+        log = (ray_out / r["log"]).read_text()  # the tasks' logs, collected on the driver
+        assert "$ ns-train " in log and "6DGS module:" in log
+        ours, theirs = gaussians(ray_out, key), gaussians(local_out, key)
+        assert ours.keys() == theirs.keys()
+        for name in ours:  # bit-identical, the resumed runs (one per scheduler) included
+            assert torch.equal(ours[name], theirs[name]), (key, name)
+
+
+def test_reloc_eval_takes_the_runs_the_index_records_as_done(local_runs):
+    out, index, _, _ = local_runs
+    assert (out / "submap_bad" / METHODS[0]).is_dir()  # a failed run leaves a folder behind
+    found = find_runs([out])
+    assert set(found) == {(s, m) for s in GOOD for m in METHODS}
+    assert all(found[(s, m)] == out / index["runs"][f"{s}/{m}"]["config"] for s, m in found)
