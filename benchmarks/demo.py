@@ -1,4 +1,4 @@
-"""The README demo as a benchmark (not a test: ~8 min on an idle 2-core machine): `reloc-demo`'s run
+"""The README demo as a benchmark (not a test: ~7 min on an idle 2-core machine): `reloc-demo`'s run
 (`make demo`, or any reloc-demo options after `--`), its stage timings, and, with `--baseline
 DIR` (another demo's output folder, same options), whether it reproduced that run exactly: Table I
 (recon.json), the retrieval, every evaluation record and the summary, timings aside.

@@ -6,7 +6,8 @@ scheduler one run's `ns-train` is killed (SIGKILL) after its first checkpoint, i
 from that checkpoint and still ends bit-identical to the other scheduler's uninterrupted run; a
 submap whose keyframe image is missing fails every attempt, is reported with its log's tail, and
 the other runs finish; a rerun starts nothing; `reloc-eval` takes only the runs the index records
-as done."""
+as done; SIGINT to the command stops the run under way, recorded as interrupted, and leaves the
+finished runs as they were."""
 
 from __future__ import annotations
 
@@ -14,6 +15,8 @@ import json
 import os
 import shutil
 import signal
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -184,3 +187,36 @@ def test_reloc_eval_takes_the_runs_the_index_records_as_done(local_runs):
     found = find_runs([out])
     assert set(found) == {(s, m) for s in GOOD for m in METHODS}
     assert all(found[(s, m)] == out / index["runs"][f"{s}/{m}"]["config"] for s, m in found)
+
+
+def test_ctrl_c_stops_the_runs_under_way_and_keeps_the_finished(local_runs, world):
+    """`reloc-train` (the command) on finished runs plus a new one: SIGINT while the new one trains."""
+    out, first, _, _ = local_runs
+    new = "submap_000/regsplatfacto-photo"
+    argv = [str(Path(sys.executable).parent / "reloc-train"), "--map", str(world), "--methods", *METHODS]
+    argv += ["regsplatfacto-photo", "--submaps", "submap_000", "--out", str(out), "--steps", str(STEPS)]
+    argv += ["--schedule.warmup-length", "10", "--schedule.refine-every", "10", "--schedule.sh-degree-interval", "10"]
+    argv += ["--sixdgs-steps", "3", "--checkpoints", "4", "--device", "cpu", "--threads", "1"]
+    cfg = stage(world, out, ["submap_000"])
+    cfg.methods = [*METHODS, "regsplatfacto-photo"]
+    (job,) = [j for j in plan(cfg) if j.key == new]
+    assert all(j.tag == job.tag for j in plan(cfg))  # the same settings as the finished runs: they are skipped
+    finished = {c: c.stat().st_mtime_ns for c in out.glob("submap_000/*/*/nerfstudio_models/*.ckpt")}
+    assert len(finished) == len(METHODS)
+    # SIGINT as a terminal's Ctrl-C delivers it (a test worker may run with SIGINT ignored, which a child inherits)
+    restore = lambda: signal.signal(signal.SIGINT, signal.SIG_DFL)
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, preexec_fn=restore)
+    deadline = time.monotonic() + 300
+    while progress(job) is None and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.1)
+    pid = progress(job)["pid"]
+    proc.send_signal(signal.SIGINT)
+    printed = proc.communicate(timeout=120)[0]
+    assert proc.returncode == 130 and "stopped; finished runs are kept" in printed
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)  # the training stopped with it
+    runs = json.loads((out / "index.json").read_text())["runs"]
+    assert runs[new]["status"] == "interrupted" and "resumes it" in runs[new]["error"]
+    for m in METHODS:
+        assert runs[f"submap_000/{m}"]["status"] == "done" and runs[f"submap_000/{m}"]["attempts"] == 0
+    assert {c: c.stat().st_mtime_ns for c in finished} == finished  # the finished runs untouched

@@ -133,15 +133,22 @@ def train_map(
     if todo:
         scheduler = SCHEDULERS[cfg.scheduler](cfg, device)
         scheduler.setup()
-        stop = stop or threading.Event()
-        worker = threading.Thread(target=scheduler.run, args=(todo, board, stop), daemon=True)
-        worker.start()
+        stop, finished = stop or threading.Event(), threading.Event()
+
+        def run() -> None:
+            try:
+                scheduler.run(todo, board, stop)
+            finally:
+                finished.set()
+
+        threading.Thread(target=run, daemon=True).start()
+        # Waiting on an Event, not Thread.join: a Ctrl-C during Python 3.11's join(timeout) marks
+        # the thread as ended while it still runs, and the next join returns at once.
         try:
-            while worker.is_alive():
-                worker.join(timeout=0.25)
+            while not finished.wait(timeout=0.25):
                 watch(board)
         except KeyboardInterrupt:
             stop.set()
-            worker.join()
+            finished.wait()
             raise
     return read_index(Path(cfg.out))

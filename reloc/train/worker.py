@@ -100,7 +100,7 @@ def _run_child(
             while child.poll() is None:
                 if stop.is_set():
                     _stop(child)
-                    raise Interrupted(f"stopped: {' '.join(argv[:2])}")
+                    raise Interrupted("stopped before its end; the next call resumes it from its latest checkpoint")
                 poll()
                 time.sleep(POLL_S)
         finally:
