@@ -10,7 +10,7 @@ CPU, without 6DGS modules) into OUT/k<K>/. Reported per K: steps per second summ
 (all steps over the wall time from the first start to the last end), each run's ms/iter, peak
 memory and final Gaussian count, and Table I (`reloc-recon`) of the first submap's run, which every
 K trains with the same seed: packing runs must not change what they learn. OUT/throughput.json
-holds everything; the table is printed.
+(and --json) holds everything, written after each K; the table is printed.
 """
 
 from __future__ import annotations
@@ -42,6 +42,8 @@ class Throughput:
     steps: int | None = None
     """Training steps (default: the profile's)."""
     device: Literal["cpu", "cuda"] = "cuda"
+    json: Path | None = None
+    """A copy of OUT/throughput.json; both are written after each K, so a cut run keeps what it measured."""
 
 
 def measure(cfg: Throughput, k: int) -> dict:
@@ -83,9 +85,13 @@ def main() -> None:
     cfg = tyro.cli(Throughput, description=__doc__)
     if len(cfg.submaps) < max(cfg.ks):
         raise SystemExit(f"--submaps: {len(cfg.submaps)} given, K up to {max(cfg.ks)} needs as many")
-    results = [measure(cfg, k) for k in cfg.ks]
-    cfg.out.mkdir(parents=True, exist_ok=True)
-    (cfg.out / "throughput.json").write_text(json.dumps({"settings": vars(cfg), "results": results}, default=str))
+    results = []
+    for k in cfg.ks:
+        results.append(measure(cfg, k))
+        text = json.dumps({"settings": vars(cfg), "results": results}, default=str)
+        for path in filter(None, (cfg.out / "throughput.json", cfg.json)):
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(text)
     table = Table(title=f"reloc-train throughput: {cfg.method}, {cfg.device}")
     for col in ("K", "steps/s", "wall s", "ms/iter per run", "peak MB", "Gaussians", "Chamfer", "PSNR"):
         table.add_column(col, justify="right")

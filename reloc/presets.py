@@ -16,14 +16,28 @@ from reloc.pose.rays import RayConfig
 from reloc.pose.sixdgs import SixDGSConfig
 from reloc.pose.sixdgs_train import TrainConfig
 
-STEP_FIELDS = ("warmup_length", "refine_every", "sh_degree_interval", "chamfer_start", "chamfer_end")
+STEP_FIELDS = (
+    "warmup_length",
+    "refine_every",
+    "resolution_schedule",
+    "sh_degree_interval",
+    "stop_screen_size_at",
+    "stop_split_at",
+    "chamfer_start",
+    "chamfer_end",
+    "lr_decay_steps",
+)
 """The schedule's fields counted in training steps: they scale with `steps`."""
+
+DECAYING_OPTIMIZERS = ("means", "camera_opt", "bilateral_grid")
+"""The optimisers of every regsplatfacto method whose learning rate decays (regsplatfacto/
+method_configs.py); `Schedule.lr_decay_steps` sets the length of all their decays."""
 
 
 @dataclass(frozen=True)
 class Schedule:
     """A regsplatfacto method's training schedule; a field left None keeps the method's own value
-    (regsplatfacto/method_configs.py: the paper's, for 20,000 steps), which does not scale."""
+    (regsplatfacto/method_configs.py), which does not scale (`PAPER_SCHEDULE` names them all)."""
 
     steps: int
     """Training steps (ns-train's --max-num-iterations)."""
@@ -33,29 +47,40 @@ class Schedule:
     """Steps before the first densification."""
     refine_every: int | None = None
     """Steps between densifications."""
+    resolution_schedule: int | None = None
+    """Steps between image upscales (with `num_downscales` > 0)."""
     sh_degree_interval: int | None = None
     """Steps between spherical-harmonics degree increases."""
+    stop_screen_size_at: int | None = None
+    """Step after which Gaussians are no longer culled or split by their screen size."""
+    stop_split_at: int | None = None
+    """Step after which no Gaussian is split or duplicated (pruning goes on)."""
     chamfer_start: int | None = None
     """Step at which the LiDAR Chamfer loss starts ramping up."""
     chamfer_end: int | None = None
     """Step at which the Chamfer ramp reaches its full weight."""
     num_random: int | None = None
     """Gaussians of a random initialisation (the variants without LiDAR seeds)."""
+    lr_decay_steps: int | None = None
+    """Steps over which the learning rates decay to their final values (splatfacto's span its whole
+    run); None keeps each method's own span (its step count: 20,000, the photometric 30,000)."""
 
     def scaled(self, steps: int) -> Schedule:
         """This schedule compressed (or stretched) to `steps` steps: every step count in proportion,
-        rounded down; densification at least every step."""
+        rounded down; densification and upscaling intervals at least one step (splatfacto divides
+        by them)."""
         changes = {}
         for name in STEP_FIELDS:
             value = getattr(self, name)
             if value is not None:
                 changes[name] = value * steps // self.steps
-        if self.refine_every is not None:
-            changes["refine_every"] = max(1, changes["refine_every"])  # ns-train's refinement divides by it
+                if name in ("refine_every", "resolution_schedule"):
+                    changes[name] = max(1, changes[name])
         return dataclasses.replace(self, steps=steps, **changes)
 
     def ns_train_args(self) -> list[str]:
-        """ns-train's trainer and model options for this schedule (no evaluation during training)."""
+        """ns-train's trainer, model and optimiser options for this schedule (no evaluation during
+        training)."""
         args = [
             "--vis",
             "tensorboard",
@@ -70,8 +95,11 @@ class Schedule:
         ]
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
-            if f.name != "steps" and value is not None:
+            if f.name not in ("steps", "lr_decay_steps") and value is not None:
                 args += [f"--pipeline.model.{f.name.replace('_', '-')}", str(value)]
+        if self.lr_decay_steps is not None:
+            for name in DECAYING_OPTIMIZERS:
+                args += [f"--optimizers.{name.replace('_', '-')}.scheduler.max-steps", str(self.lr_decay_steps)]
         return args
 
 
@@ -97,25 +125,45 @@ class Profile:
 
 ProfileName = Literal["cpu", "paper"]
 
+PAPER_SCHEDULE = Schedule(
+    steps=20000,
+    warmup_length=500,
+    refine_every=100,
+    resolution_schedule=3000,
+    sh_degree_interval=1000,
+    stop_screen_size_at=4000,
+    stop_split_at=15000,
+    chamfer_start=2000,
+    chamfer_end=8000,
+    lr_decay_steps=20000,
+)
+"""The methods' own 20,000-step schedule (splatfacto's densification, the paper's 2k→8k Chamfer
+ramp, learning rates decaying over the run), every step count explicit so that `scaled` compresses
+all of it."""
+
 PROFILES: dict[str, Profile] = {
-    # The paper's schedule compressed to 300 steps at full resolution (its 2k→8k Chamfer ramp over
-    # 20k steps, scaled), and a smaller 6DGS module: 20 Ellicell cells instead of 50 keep the demo's
-    # evaluation at ~2.7 min instead of ~5.7 min (docs/results.md compares the two).
+    # The paper's schedule compressed to 300 steps at full resolution, with densification and SH
+    # growth every 30/60 steps rather than every 1.5/15, splitting and screen-size culling until
+    # the end rather than to 75 % / 20 % of the run, the learning rates decaying over each method's
+    # own step count (decayed over the 300 steps, the full method's held-out PSNR drops from 20.76
+    # to 19.89 dB: docs/results.md), and a smaller 6DGS module: 20 Ellicell cells instead of 50
+    # keep the demo's evaluation at ~2.7 min instead of ~5.7 min (docs/results.md compares the two).
     "cpu": Profile(
-        Schedule(
-            steps=300,
+        dataclasses.replace(
+            PAPER_SCHEDULE.scaled(300),
             num_downscales=0,
             warmup_length=60,
             refine_every=30,
             sh_degree_interval=60,
-            chamfer_start=30,
-            chamfer_end=120,
+            stop_screen_size_at=300,
+            stop_split_at=300,
             num_random=20000,
+            lr_decay_steps=None,
         ),
         SixDGSConfig(width=128, short_side=192, rays=RayConfig(cells=20, max_gaussians=800)),
         TrainConfig(steps=200, batch=4),
     ),
-    # The methods' own 20,000-step schedule and the module's defaults (both the paper's, GPU-sized).
-    "paper": Profile(Schedule(steps=20000)),
+    # The methods' own schedule and the module's defaults (both the paper's, GPU-sized).
+    "paper": Profile(PAPER_SCHEDULE),
 }
 assert set(PROFILES) == set(get_args(ProfileName)), "ProfileName lists the names of PROFILES"

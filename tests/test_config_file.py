@@ -5,6 +5,7 @@ accepted by ns-train's own parser; the named profiles give the demo's settings."
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -17,7 +18,7 @@ from reloc.cli.demo import DemoCommand, eval_config, train_stage
 from reloc.eval.localize import EvalConfig
 from reloc.pipeline import EvalStage
 from reloc.pose.sixdgs import SixDGSConfig
-from reloc.presets import PROFILES, Schedule
+from reloc.presets import DECAYING_OPTIMIZERS, PAPER_SCHEDULE, PROFILES, STEP_FIELDS, Schedule
 from reloc.train.map import plan
 from reloc.train.worker import Placement, attempt_spec
 
@@ -104,7 +105,8 @@ def test_demo_configs_give_commands_their_stages_accept(name, tmp_path):
 
 
 # The demo's ns-train and reloc-eval options before the profiles existed (its `train_args(steps,
-# "scaled")` and `sixdgs_args(steps, "cpu")`): the `cpu` profile must train and evaluate exactly so.
+# "scaled")` and `sixdgs_args(steps, "cpu")`), with the step counts the schedule gained since
+# (upscaling, the ends of splitting and screen-size culling), which train exactly as before.
 TRAINER = [
     "--vis",
     "tensorboard",
@@ -117,6 +119,14 @@ TRAINER = [
     "--steps-per-eval-batch",
     "0",
 ]
+DECAYS = [
+    "--optimizers.means.scheduler.max-steps",
+    "{steps}",
+    "--optimizers.camera-opt.scheduler.max-steps",
+    "{steps}",
+    "--optimizers.bilateral-grid.scheduler.max-steps",
+    "{steps}",
+]
 SCALED = [
     *TRAINER,
     "--pipeline.model.num-downscales",
@@ -125,8 +135,14 @@ SCALED = [
     "{fifth}",
     "--pipeline.model.refine-every",
     "{refine}",
+    "--pipeline.model.resolution-schedule",
+    "{upscale}",
     "--pipeline.model.sh-degree-interval",
     "{fifth}",
+    "--pipeline.model.stop-screen-size-at",
+    "{steps}",
+    "--pipeline.model.stop-split-at",
+    "{steps}",
     "--pipeline.model.chamfer-start",
     "{tenth}",
     "--pipeline.model.chamfer-end",
@@ -148,6 +164,20 @@ CPU_SIXDGS = [
 ]
 
 
+def _assert_ns_train_reads(schedule: Schedule) -> None:
+    """ns-train reads every field of `schedule` into its model config, and its decay span (or the
+    method's own) into every learning-rate decay of the method."""
+    trainer = _ns_train_config(["regsplatfacto", *schedule.ns_train_args()])
+    for f in dataclasses.fields(schedule):
+        if f.name not in ("steps", "lr_decay_steps") and getattr(schedule, f.name) is not None:
+            assert getattr(trainer.pipeline.model, f.name) == getattr(schedule, f.name), f.name
+    assert trainer.max_num_iterations == schedule.steps
+    default = _ns_train_config(["regsplatfacto"]).optimizers
+    for name in DECAYING_OPTIMIZERS:
+        expected = default[name]["scheduler"].max_steps if schedule.lr_decay_steps is None else schedule.lr_decay_steps
+        assert trainer.optimizers[name]["scheduler"].max_steps == expected, name
+
+
 @pytest.mark.parametrize("steps", [300, 200, 40, 7])
 def test_the_cpu_profile_is_the_demos_schedule_at_any_step_count(steps):
     values = {
@@ -155,45 +185,49 @@ def test_the_cpu_profile_is_the_demos_schedule_at_any_step_count(steps):
         "fifth": steps // 5,
         "tenth": steps // 10,
         "refine": max(1, steps // 10),
+        "upscale": max(1, 3 * steps // 20),  # splatfacto's 3,000 of 20,000
         "two_fifths": 2 * steps // 5,
     }
     schedule = PROFILES["cpu"].at(steps).schedule
     assert schedule.ns_train_args() == [a.format(**values) for a in SCALED]
     assert PROFILES["cpu"].schedule.steps == 300 and PROFILES["cpu"].at().schedule == PROFILES["cpu"].schedule
-    # ns-train reads every field of the schedule into its model config.
-    model = _ns_train_config(["regsplatfacto", *schedule.ns_train_args()]).pipeline.model
-    for f in (
-        "num_downscales",
-        "warmup_length",
-        "refine_every",
-        "sh_degree_interval",
-        "chamfer_start",
-        "chamfer_end",
-        "num_random",
-    ):
-        assert getattr(model, f) == getattr(schedule, f), f
+    _assert_ns_train_reads(schedule)
 
 
-def test_the_paper_profile_keeps_the_methods_own_schedule_and_6dgs():
+def test_the_paper_profile_is_the_methods_own_schedule_and_6dgs():
+    from nerfstudio.configs.method_configs import all_methods
+
     paper = PROFILES["paper"]
-    assert paper.schedule == Schedule(steps=20000) and paper.schedule.scaled(1000) == Schedule(steps=1000)
-    assert paper.schedule.ns_train_args() == [a.format(steps=20000) for a in TRAINER]
+    # Every step count of the schedule is the method's own value, so the profile trains exactly as
+    # ns-train's default does; and every method's decaying optimisers are those the schedule sets.
     trainer = _ns_train_config(["regsplatfacto", *paper.schedule.ns_train_args()])
-    assert trainer == _ns_train_config(
-        [
-            "regsplatfacto",
-            "--vis",
-            "tensorboard",
-            "--steps-per-eval-image",
-            "0",
-            "--steps-per-eval-all-images",
-            "0",
-            "--steps-per-eval-batch",
-            "0",
-        ]
-    )
+    assert trainer == _ns_train_config(["regsplatfacto", *TRAINER[:2], *TRAINER[4:]])
+    method = all_methods["regsplatfacto"]
+    for f in STEP_FIELDS:
+        own = (
+            method.optimizers["means"]["scheduler"].max_steps
+            if f == "lr_decay_steps"
+            else getattr(method.pipeline.model, f)
+        )
+        assert getattr(paper.schedule, f) == own, f
+    for method in ("regsplatfacto", "regsplatfacto-photo", "regsplatfacto-lidar", "regsplatfacto-chamfer-lidar"):
+        optimizers = all_methods[method].optimizers
+        assert {n for n, o in optimizers.items() if o["scheduler"] is not None} == set(DECAYING_OPTIMIZERS)
     assert paper.sixdgs == SixDGSConfig() and paper.at(sixdgs_steps=300).sixdgs_train.steps == 300
     assert paper.sixdgs_train.steps == 1500  # the paper's
+
+
+@pytest.mark.parametrize("steps", [5000, 40000, 3])
+def test_steps_scale_every_step_count_of_the_paper_schedule(steps):
+    scaled = PROFILES["paper"].at(steps).schedule
+    for f in STEP_FIELDS:
+        expected = getattr(PAPER_SCHEDULE, f) * steps // 20000
+        if f in ("refine_every", "resolution_schedule"):
+            expected = max(1, expected)  # splatfacto divides by these
+        assert getattr(scaled, f) == expected, f
+    assert scaled.steps == steps == scaled.lr_decay_steps and scaled.stop_split_at < steps
+    assert scaled.ns_train_args()[-len(DECAYS) :] == [a.format(steps=steps) for a in DECAYS]
+    _assert_ns_train_reads(scaled)
 
 
 def test_the_demos_6dgs_is_the_cpu_profiles():

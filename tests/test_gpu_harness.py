@@ -5,9 +5,10 @@ it does not load or render there, `prebuilt_gsplat.py use` must leave no shim be
 JIT-builds from its sources, or stop with a message naming the fix when the installed gsplat has
 none. On this CPU machine no `.so` can render, which is exactly the failing case. install.sh must
 install a wheelhouse with pip alone (`--no-index --find-links`), and run.sh must refuse steps it does
-not know.
+not know. Submap bundles unpack, alone or several together, as a world the pipeline validates.
 """
 
+import json
 import os
 import shutil
 import subprocess
@@ -16,6 +17,8 @@ import zipfile
 from pathlib import Path
 
 import gsplat
+import numpy as np
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 GPU = ROOT / "benchmarks" / "gpu"
@@ -118,3 +121,32 @@ def test_the_harness_scripts_parse():
     for script in sorted(GPU.glob("*.sh")):
         out = subprocess.run(["bash", "-n", str(script)], check=False, capture_output=True, text=True)
         assert out.returncode == 0, f"{script.name}: {out.stderr}"
+
+
+def test_bundles_unpack_as_one_world_that_validates(tiny_world, tmp_path):
+    from benchmarks.gpu.bundle import pack, unpack
+    from reloc.pipeline import ValidateStage, validate
+
+    names = ["submap_002", "submap_000"]
+    for name in names:
+        pack(tiny_world, name, tmp_path / "bundles" / name)
+    world = tmp_path / "world"
+    unpack([tmp_path / "bundles" / n for n in names], world)
+    summary = validate(ValidateStage(world))  # the dataparser reads every submap, with its priors
+    assert [s["submap"] for s in summary["submaps"]] == names
+    assert all(set(s["priors"]) == {"depth", "normal", "gt_depth"} for s in summary["submaps"])
+    original = {q["name"]: q for q in json.loads((tiny_world / "queries.json").read_text())["queries"]}
+    kept = json.loads((world / "queries.json").read_text())["queries"]
+    # Each query relevant to either submap, once, its relevance cut to those two in the world's order.
+    expected = {n for n, q in original.items() if set(q["relevant_submaps"]) & set(names)}
+    assert sorted(q["name"] for q in kept) == sorted(expected) and expected
+    for q in kept:
+        assert q["relevant_submaps"] == [s for s in original[q["name"]]["relevant_submaps"] if s in names]
+    for name in names:  # depth survives the 16-bit millimetre PNG to within half a millimetre
+        frames = json.loads((tiny_world / name / "transforms.json").read_text())["frames"]
+        for f in frames[:3]:
+            a = np.load(tiny_world / name / f["gt_depth_file_path"])
+            b = np.load(world / name / "gt_depth" / f"{Path(f['file_path']).stem}.npy")
+            assert np.abs(a - b).max() <= 0.0005 + 2e-5  # + float32 steps at 170 m
+    with pytest.raises(SystemExit, match="a submap given twice"):
+        unpack([tmp_path / "bundles" / names[0]] * 2, tmp_path / "again")

@@ -1,18 +1,21 @@
 """Pack one submap of a synthetic world, with the world's queries relevant to it, into a compact bundle
-for the GPU machine (a wheelhouse's bundles/); unpack it there as a one-submap world.
+for the GPU machine (a wheelhouse's bundles/); unpack one or more bundles there as one world.
 
     python -m benchmarks.gpu.bundle pack WORLD submap_010 WHEELHOUSE/bundles/submap_010
     python -m benchmarks.gpu.bundle unpack WHEELHOUSE/bundles/submap_010 /tmp/world   # -> /tmp/world/submap_010
+    python -m benchmarks.gpu.bundle unpack B/submap_010 B/submap_018 /tmp/map         # a two-submap world
     python -m benchmarks.gpu.bundle submap WHEELHOUSE/bundles/submap_010              # prints the submap's name
     python -m benchmarks.gpu.bundle module RUN/sixdgs/effnet_lite0.pt WHEELHOUSE/demo/effnet_lite0_paper.pt
 
 Packing keeps the submap's images, LiDAR and transforms.json (without links to MVS priors), and
-stores its exact depth as 16-bit PNG millimetres (48 KB instead of 1.4 MB a frame at 688x512). It
+stores its exact depth as millimetres in two 16-bit PNGs, the low and the high half (~50 KB instead
+of 1.4 MB a frame at 688x512; the high half is zero but beyond 65.5 m, the far terrain). It
 also keeps the submap's entry of map.json and the queries whose `relevant_submaps` name it (images
-only; their relevance list cut to this submap). Unpacking restores float32 depth (1 mm steps),
-writes oracle MVS priors from it (reloc.mvs.priors.write_exact_priors), and writes map.json and
-queries.json of the one-submap world, so `train_timing --data /tmp/world/submap_010` and
-`sixdgs_pose --world /tmp/world` both run.
+only). Unpacking restores float32 depth (1 mm steps), writes oracle MVS priors from it
+(reloc.mvs.priors.write_exact_priors), and writes map.json and queries.json of the world: the
+bundles' submaps in the order given, each query once, its `relevant_submaps` cut to them. So
+`train_timing --data /tmp/world/submap_010`, `sixdgs_pose --world /tmp/world` and
+`reloc-train --map /tmp/map` all run.
 
 `module` copies a trained 6DGS module without its optimizer state (a paper-sized one: 20 MB -> 8 MB),
 which `load_sixdgs` reads for inference; training cannot resume from the copy.
@@ -40,11 +43,15 @@ def pack(world: Path, submap: str, dst: Path) -> None:
         # MVS priors linked by reloc-mvs are not packed: unpacking writes oracle priors in their place.
         for link in ("depth_file_path", "normal_file_path"):
             f.pop(link, None)
-        depth = np.load(src / f.pop("gt_depth_file_path"))
+        depth_path = src / f.pop("gt_depth_file_path")
+        depth = np.load(depth_path)
+        if not np.isfinite(depth).all() or depth.min() < 0 or depth.max() >= 2**32 / 1000.0:
+            raise SystemExit(f"{depth_path}: depth outside [0, {2**32 / 1000.0:.0f} m) (0 = none)")
+        mm = np.round(depth.astype(np.float64) * 1000.0).astype(np.uint32)
         name = Path(f["file_path"]).stem
-        Image.fromarray(np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)).save(
-            dst / "depth_mm" / f"{name}.png"
-        )
+        # Millimetres as two 16-bit PNGs: the low half, and the high one (zero but beyond 65.5 m).
+        Image.fromarray((mm & 0xFFFF).astype(np.uint16)).save(dst / "depth_mm" / f"{name}.png")
+        Image.fromarray((mm >> 16).astype(np.uint16)).save(dst / "depth_mm" / f"{name}_hi.png")
     (dst / "transforms.json").write_text(json.dumps(meta, indent=1))
 
     world_map = json.loads((world / "map.json").read_text())
@@ -56,7 +63,6 @@ def pack(world: Path, submap: str, dst: Path) -> None:
     for q in queries["queries"]:
         if submap in q.get("relevant_submaps", []):
             q = {k: v for k, v in q.items() if k != "gt_depth_file_path"}
-            q["relevant_submaps"] = [submap]
             (dst / "queries" / Path(q["file_path"]).parent).mkdir(parents=True, exist_ok=True)
             shutil.copy(world / q["file_path"], dst / "queries" / q["file_path"])
             keep.append(q)
@@ -73,26 +79,39 @@ def submap_name(src: Path) -> str:
     return json.loads((src / "world.json").read_text())["map"]["submaps"][0]["name"]
 
 
-def unpack(src: Path, world: Path) -> None:
+def unpack(srcs: list[Path], world: Path) -> None:
+    """Unpack the bundles `srcs` as the world `world` (its map.json and queries.json written anew)."""
     from reloc.mvs.priors import write_exact_priors
 
-    world_meta = json.loads((src / "world.json").read_text())
-    submap = submap_name(src)
-    dst = world / submap
-    shutil.copytree(src, dst, dirs_exist_ok=True, ignore=shutil.ignore_patterns("queries", "world.json"))
-    if (src / "queries").is_dir():
-        shutil.copytree(src / "queries", world, dirs_exist_ok=True)
-    meta = json.loads((dst / "transforms.json").read_text())
-    (dst / "gt_depth").mkdir(exist_ok=True)
-    for f in meta["frames"]:
-        name = Path(f["file_path"]).stem
-        depth = np.asarray(Image.open(dst / "depth_mm" / f"{name}.png"), dtype=np.float32) / 1000.0
-        f["gt_depth_file_path"] = f"gt_depth/{name}.npy"
-        np.save(dst / f["gt_depth_file_path"], depth)
-    (dst / "transforms.json").write_text(json.dumps(meta, indent=1))
-    write_exact_priors(dst)
-    (world / "map.json").write_text(json.dumps(world_meta["map"], indent=1))
-    (world / "queries.json").write_text(json.dumps(world_meta["queries"], indent=1))
+    metas = [json.loads((src / "world.json").read_text()) for src in srcs]
+    names = [submap_name(src) for src in srcs]
+    if len(set(names)) < len(names):
+        raise SystemExit(f"bundles {', '.join(map(str, srcs))}: a submap given twice ({', '.join(names)})")
+    for src, submap in zip(srcs, names, strict=True):
+        dst = world / submap
+        shutil.copytree(src, dst, dirs_exist_ok=True, ignore=shutil.ignore_patterns("queries", "world.json"))
+        if (src / "queries").is_dir():
+            shutil.copytree(src / "queries", world, dirs_exist_ok=True)
+        meta = json.loads((dst / "transforms.json").read_text())
+        (dst / "gt_depth").mkdir(exist_ok=True)
+        for f in meta["frames"]:
+            name = Path(f["file_path"]).stem
+            lo, hi = (np.asarray(Image.open(dst / "depth_mm" / f"{n}.png"), np.uint32) for n in (name, f"{name}_hi"))
+            depth = ((hi << 16) | lo).astype(np.float64) / 1000.0
+            f["gt_depth_file_path"] = f"gt_depth/{name}.npy"
+            np.save(dst / f["gt_depth_file_path"], depth.astype(np.float32))
+        (dst / "transforms.json").write_text(json.dumps(meta, indent=1))
+        write_exact_priors(dst)
+    # A query's relevance list, most-overlapping first, cut to the unpacked submaps.
+    queries = {q["name"]: q for meta in metas for q in meta["queries"]["queries"]}
+    for q in queries.values():
+        q["relevant_submaps"] = [s for s in q["relevant_submaps"] if s in names]
+    world_map = {**metas[0]["map"], "submaps": [m["map"]["submaps"][0] for m in metas]}
+    subset = f"queries relevant to {', '.join(names)}"
+    (world / "map.json").write_text(json.dumps(world_map, indent=1))
+    (world / "queries.json").write_text(
+        json.dumps({**metas[0]["queries"], "queries": list(queries.values()), "bundle_subset": subset}, indent=1)
+    )
 
 
 def strip_module(src: Path, dst: Path) -> None:
@@ -108,8 +127,8 @@ def strip_module(src: Path, dst: Path) -> None:
 if __name__ == "__main__":
     if len(sys.argv) == 5 and sys.argv[1] == "pack":
         pack(Path(sys.argv[2]), sys.argv[3], Path(sys.argv[4]))
-    elif len(sys.argv) == 4 and sys.argv[1] == "unpack":
-        unpack(Path(sys.argv[2]), Path(sys.argv[3]))
+    elif len(sys.argv) >= 4 and sys.argv[1] == "unpack":
+        unpack([Path(a) for a in sys.argv[2:-1]], Path(sys.argv[-1]))
     elif len(sys.argv) == 3 and sys.argv[1] == "submap":
         print(submap_name(Path(sys.argv[2])))
     elif len(sys.argv) == 4 and sys.argv[1] == "module":

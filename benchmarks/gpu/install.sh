@@ -23,10 +23,14 @@ else
     touch "$WORK/site/.installed"
   fi
   export PYTHONPATH=$WORK/site:$PWD
-  # The plugin is on PYTHONPATH, not installed, so nerfstudio's entry points cannot find it: name it
-  # for eval_setup (reloc-6dgs, reloc-recon); train_timing registers it itself.
-  export NERFSTUDIO_METHOD_CONFIGS="regsplatfacto=regsplatfacto.method_configs:regsplatfacto"
-  export NERFSTUDIO_DATAPARSER_CONFIGS="metric-submap=regsplatfacto.dataparser_spec:metric_submap"
+  # The plugin is on PYTHONPATH, not installed, so nerfstudio's entry points cannot find it: name its
+  # methods and dataparser (pyproject.toml's entry points) for ns-train, eval_setup and reloc-train.
+  entry_points() { "$PY" -c 'import sys, tomllib
+e = tomllib.load(open("pyproject.toml", "rb"))["project"]["entry-points"][sys.argv[1]]
+print(",".join(f"{k}={v}" for k, v in e.items()))' "$1"; }
+  NERFSTUDIO_METHOD_CONFIGS=$(entry_points nerfstudio.method_configs) || return 1
+  NERFSTUDIO_DATAPARSER_CONFIGS=$(entry_points nerfstudio.dataparser_configs) || return 1
+  export NERFSTUDIO_METHOD_CONFIGS NERFSTUDIO_DATAPARSER_CONFIGS
   if [ -f "$WHEELHOUSE/gsplat_cuda.so" ]; then
     "$PY" benchmarks/gpu/prebuilt_gsplat.py use "$WORK/site" "$WHEELHOUSE/gsplat_cuda.so" || return 1
   fi

@@ -17,8 +17,11 @@
 #                  trained on ($WHEELHOUSE/demo/bundle); MODULES="A.pt B.pt" times other modules trained
 #                  on that submap (sixdgs_demo_A.json, ...). Needs no gsplat
 #   pnp            benchmarks.pnp_matchers: ALIKED + LightGlue on the GPU, on $WORK/world
+#   throughput     benchmarks.train_throughput: reloc-train with K = $KS (default "1 2 3 4") runs of
+#                  $METHOD (default regsplatfacto) on one GPU at once, $STEPS steps each (the paper's
+#                  schedule scaled), on the world of the bundles $SUBMAPS ($WORK/map, one submap a run)
 # Settings: WHEELHOUSE, OUT (default outputs/gpu), SUBMAP (default submap_010), STEPS, SET, MODULES,
-# SIXDGS_ARGS, DEV (default cuda), PY (default python3), WORK (default /tmp/reloc-gpu);
+# SIXDGS_ARGS, SUBMAPS, KS, METHOD, DEV (default cuda), PY (default python3), WORK (default /tmp/reloc-gpu);
 # TIME_LIMIT_S: when set, each step gets what is left of it, so a job's time limit cuts the last step
 # short instead of the whole job; SKIP_INSTALL=1: use the current Python environment, only unpacking
 # the bundle (a dry run on a CPU machine with the project's environment and DEV=cpu).
@@ -76,7 +79,17 @@ while [ $# -gt 0 ]; do
                  done ;;
     pnp) step pnp "$PY" -m benchmarks.pnp_matchers --world "$WORK/world" --matchers aliked-lightglue \
            --device "$DEV" --json "$OUT/pnp_gpu.json" ;;
-    *) echo "unknown step $1 (build, parity, loss-graph, train METHOD, sixdgs-s3li, sixdgs-demo, pnp)" >&2; exit 2 ;;
+    throughput) need_wheelhouse throughput
+                [ -n "${SUBMAPS:-}" ] || { echo "throughput needs SUBMAPS (bundles under $WH/bundles)" >&2; exit 2; }
+                names=""; bundles=""
+                for s in $SUBMAPS; do names="$names $s"; bundles="$bundles $WH/bundles/$s"; done
+                # shellcheck disable=SC2086  # the lists hold several words
+                [ -f "$WORK/map/map.json" ] || "$PY" -m benchmarks.gpu.bundle unpack $bundles "$WORK/map" || exit 1
+                # shellcheck disable=SC2086
+                step throughput "$PY" -m benchmarks.train_throughput --map "$WORK/map" --submaps $names \
+                  --ks ${KS:-1 2 3 4} --method "${METHOD:-regsplatfacto}" --steps "${STEPS:-20000}" \
+                  --device "$DEV" --out "$WORK/throughput" --json "$OUT/throughput.json" ;;
+    *) echo "unknown step $1 (build, parity, loss-graph, train METHOD, sixdgs-s3li, sixdgs-demo, pnp, throughput)" >&2; exit 2 ;;
   esac
   shift
 done

@@ -3,6 +3,8 @@ collapse from retrieved frames to candidate submaps.
 
 On disk (default `MAP/retrieval/<descriptor>/`): `index.faiss` (faiss.write_index), `ids.json`
 (faiss id i → {submap, frame, image}), `meta.json` (descriptor settings, index settings, counts).
+FAISS is imported where an index is built, saved or read, so that the stages reading `IndexConfig`
+(every `reloc.pipeline` user: training on a GPU node too) do not need it.
 """
 
 from __future__ import annotations
@@ -10,10 +12,12 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
-import faiss
 import numpy as np
+
+if TYPE_CHECKING:
+    import faiss
 
 INDEX_FILE, IDS_FILE, META_FILE = "index.faiss", "ids.json", "meta.json"
 
@@ -52,6 +56,8 @@ class Candidate:
 
 def build_faiss_index(descriptors: np.ndarray, config: IndexConfig) -> faiss.Index:
     """An inner-product index over float32 [N, D] unit descriptors (inner product = cosine)."""
+    import faiss
+
     x = np.ascontiguousarray(descriptors, dtype=np.float32)
     n, d = x.shape
     if config.kind == "flat":
@@ -90,6 +96,8 @@ class FrameIndex:
         return cls(build_faiss_index(descriptors, config), ids, {**meta, "index": asdict(config), "frames": len(ids)})
 
     def save(self, folder: Path) -> None:
+        import faiss
+
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
         faiss.write_index(self.index, str(folder / INDEX_FILE))
@@ -110,6 +118,8 @@ class FrameIndex:
             meta = json.loads((folder / META_FILE).read_text())
         except (json.JSONDecodeError, TypeError) as err:
             raise IndexFormatError(f"{folder}: unreadable {IDS_FILE} or {META_FILE} ({err})") from err
+        import faiss
+
         index = faiss.read_index(str(folder / INDEX_FILE))
         if "nprobe" in meta.get("index", {}) and hasattr(index, "nprobe"):
             index.nprobe = meta["index"]["nprobe"]  # not stored by write_index

@@ -10,7 +10,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
 from scipy import ndimage
 
 from reloc.world.albedo import Albedo
@@ -97,6 +96,11 @@ class TerrainScene:
             verts = np.concatenate([v_coarse, v_fine])
             tris = np.concatenate([t_coarse, t_fine + len(v_coarse)])
         self.n_triangles = len(tris)
+        # open3d on first use, not at import: this module's configs reach stages that never cast a
+        # ray (training on a GPU node, where open3d is not installed), and its import takes seconds.
+        import open3d as o3d
+
+        self._tensor = o3d.core.Tensor
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(o3d.core.Tensor(verts.astype(np.float32)), o3d.core.Tensor(tris.astype(np.uint32)))
         self.rock_id = None
@@ -134,12 +138,12 @@ class TerrainScene:
 
     def _cast(self, origins: np.ndarray, dirs: np.ndarray) -> dict:
         rays = np.concatenate([origins, dirs], -1).astype(np.float32)
-        return self.scene.cast_rays(o3d.core.Tensor(rays))
+        return self.scene.cast_rays(self._tensor(rays))
 
     def occluded(self, points: np.ndarray, direction: np.ndarray) -> np.ndarray:
         """Whether the ray from each point `[M, 3]` along `direction [3]` hits the terrain."""
         rays = np.concatenate([points, np.broadcast_to(direction, points.shape)], -1).astype(np.float32)
-        return self.scene.test_occlusions(o3d.core.Tensor(rays)).numpy().astype(bool)
+        return self.scene.test_occlusions(self._tensor(rays)).numpy().astype(bool)
 
     def normals_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Smooth surface normals `[M, 3]` (bilinear in the DEM gradient field)."""
