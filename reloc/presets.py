@@ -29,6 +29,9 @@ STEP_FIELDS = (
 )
 """The schedule's fields counted in training steps: they scale with `steps`."""
 
+INTERVAL_FIELDS = ("refine_every", "resolution_schedule", "sh_degree_interval", "lr_decay_steps")
+"""The step counts that splatfacto and nerfstudio divide by: scaled, at least 1."""
+
 DECAYING_OPTIMIZERS = ("means", "camera_opt", "bilateral_grid")
 """The optimisers of every regsplatfacto method whose learning rate decays (regsplatfacto/
 method_configs.py); `Schedule.lr_decay_steps` sets the length of all their decays."""
@@ -67,14 +70,13 @@ class Schedule:
 
     def scaled(self, steps: int) -> Schedule:
         """This schedule compressed (or stretched) to `steps` steps: every step count in proportion,
-        rounded down; densification and upscaling intervals at least one step (splatfacto divides
-        by them)."""
+        rounded down; the intervals (`INTERVAL_FIELDS`) at least one step."""
         changes = {}
         for name in STEP_FIELDS:
             value = getattr(self, name)
             if value is not None:
                 changes[name] = value * steps // self.steps
-                if name in ("refine_every", "resolution_schedule"):
+                if name in INTERVAL_FIELDS:
                     changes[name] = max(1, changes[name])
         return dataclasses.replace(self, steps=steps, **changes)
 

@@ -222,7 +222,7 @@ def test_steps_scale_every_step_count_of_the_paper_schedule(steps):
     scaled = PROFILES["paper"].at(steps).schedule
     for f in STEP_FIELDS:
         expected = getattr(PAPER_SCHEDULE, f) * steps // 20000
-        if f in ("refine_every", "resolution_schedule"):
+        if f in ("refine_every", "resolution_schedule", "sh_degree_interval", "lr_decay_steps"):
             expected = max(1, expected)  # splatfacto divides by these
         assert getattr(scaled, f) == expected, f
     assert scaled.steps == steps == scaled.lr_decay_steps and scaled.stop_split_at < steps

@@ -123,6 +123,12 @@ def test_the_harness_scripts_parse():
         assert out.returncode == 0, f"{script.name}: {out.stderr}"
 
 
+def _pixels(path: Path) -> np.ndarray:
+    from PIL import Image
+
+    return np.asarray(Image.open(path))
+
+
 def test_bundles_unpack_as_one_world_that_validates(tiny_world, tmp_path):
     from benchmarks.gpu.bundle import pack, unpack
     from reloc.pipeline import ValidateStage, validate
@@ -137,16 +143,26 @@ def test_bundles_unpack_as_one_world_that_validates(tiny_world, tmp_path):
     assert all(set(s["priors"]) == {"depth", "normal", "gt_depth"} for s in summary["submaps"])
     original = {q["name"]: q for q in json.loads((tiny_world / "queries.json").read_text())["queries"]}
     kept = json.loads((world / "queries.json").read_text())["queries"]
-    # Each query relevant to either submap, once, its relevance cut to those two in the world's order.
+    # Each query relevant to either submap, once, its relevance cut to those two in the packed order.
     expected = {n for n, q in original.items() if set(q["relevant_submaps"]) & set(names)}
     assert sorted(q["name"] for q in kept) == sorted(expected) and expected
     for q in kept:
         assert q["relevant_submaps"] == [s for s in original[q["name"]]["relevant_submaps"] if s in names]
-    for name in names:  # depth survives the 16-bit millimetre PNG to within half a millimetre
+    for q in kept:  # the same pixels after the lossless WebP
+        assert np.array_equal(_pixels(world / q["file_path"]), _pixels(tiny_world / q["file_path"]))
+    for name in names:  # depth survives the millimetre PNGs to within half a millimetre, beyond 65.5 m too
         frames = json.loads((tiny_world / name / "transforms.json").read_text())["frames"]
+        for f in frames:
+            assert np.array_equal(_pixels(world / name / f["file_path"]), _pixels(tiny_world / name / f["file_path"]))
         for f in frames[:3]:
             a = np.load(tiny_world / name / f["gt_depth_file_path"])
             b = np.load(world / name / "gt_depth" / f"{Path(f['file_path']).stem}.npy")
             assert np.abs(a - b).max() <= 0.0005 + 2e-5  # + float32 steps at 170 m
+    # Unpacked one after the other into one world: the same world.
+    apart = tmp_path / "apart"
+    for name in names:
+        unpack([tmp_path / "bundles" / name], apart)
+    for f in ("map.json", "queries.json"):
+        assert json.loads((apart / f).read_text()) == json.loads((world / f).read_text()), f
     with pytest.raises(SystemExit, match="a submap given twice"):
         unpack([tmp_path / "bundles" / names[0]] * 2, tmp_path / "again")

@@ -7,13 +7,15 @@ for the GPU machine (a wheelhouse's bundles/); unpack one or more bundles there 
     python -m benchmarks.gpu.bundle submap WHEELHOUSE/bundles/submap_010              # prints the submap's name
     python -m benchmarks.gpu.bundle module RUN/sixdgs/effnet_lite0.pt WHEELHOUSE/demo/effnet_lite0_paper.pt
 
-Packing keeps the submap's images, LiDAR and transforms.json (without links to MVS priors), and
-stores its exact depth as millimetres in two 16-bit PNGs, the low and the high half (~50 KB instead
-of 1.4 MB a frame at 688x512; the high half is zero but beyond 65.5 m, the far terrain). It
-also keeps the submap's entry of map.json and the queries whose `relevant_submaps` name it (images
-only). Unpacking restores float32 depth (1 mm steps), writes oracle MVS priors from it
-(reloc.mvs.priors.write_exact_priors), and writes map.json and queries.json of the world: the
-bundles' submaps in the order given, each query once, its `relevant_submaps` cut to them. So
+Packing keeps the submap's images (PNGs as lossless WebP, ~0.6 of the size), LiDAR and
+transforms.json (without links to MVS priors), and stores its exact depth as millimetres in two
+16-bit PNGs, the low and the high half (~220 KB instead of 1.4 MB a frame at 688x512; the high half
+is zero but beyond 65.5 m, the far terrain). It also keeps the submap's entry of map.json and the
+queries whose `relevant_submaps` name it (images only). Unpacking restores the PNGs (the same
+pixels), float32 depth (1 mm steps), writes oracle MVS priors from it
+(reloc.mvs.priors.write_exact_priors), and adds the bundles' submaps to the world's map.json (in
+the order given, after those it holds) and their queries to its queries.json, each query once, its
+`relevant_submaps` the packed world's (kept as `world_relevant_submaps`) cut to the world's. So
 `train_timing --data /tmp/world/submap_010`, `sixdgs_pose --world /tmp/world` and
 `reloc-train --map /tmp/map` all run.
 
@@ -32,14 +34,30 @@ import numpy as np
 from PIL import Image
 
 
+def _pack_image(src: Path, dst: Path) -> None:
+    """A PNG as lossless WebP (~0.6 of its size; the same pixels), any other image as it is."""
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    if src.suffix.lower() == ".png":
+        Image.open(src).save(dst.with_suffix(".webp"), "WEBP", lossless=True, quality=100, method=4)
+    else:
+        shutil.copy(src, dst)
+
+
+def _unpack_images(folder: Path) -> None:
+    """Every packed WebP under `folder` back as the PNG it was packed from."""
+    for webp in sorted(folder.rglob("*.webp")):
+        Image.open(webp).save(webp.with_suffix(".png"))
+        webp.unlink()
+
+
 def pack(world: Path, submap: str, dst: Path) -> None:
     src = world / submap
     dst.mkdir(parents=True, exist_ok=True)
-    shutil.copytree(src / "images", dst / "images", dirs_exist_ok=True)
     shutil.copy(src / "lidar.ply", dst / "lidar.ply")
     meta = json.loads((src / "transforms.json").read_text())
     (dst / "depth_mm").mkdir(exist_ok=True)
     for f in meta["frames"]:
+        _pack_image(src / f["file_path"], dst / f["file_path"])
         # MVS priors linked by reloc-mvs are not packed: unpacking writes oracle priors in their place.
         for link in ("depth_file_path", "normal_file_path"):
             f.pop(link, None)
@@ -63,8 +81,7 @@ def pack(world: Path, submap: str, dst: Path) -> None:
     for q in queries["queries"]:
         if submap in q.get("relevant_submaps", []):
             q = {k: v for k, v in q.items() if k != "gt_depth_file_path"}
-            (dst / "queries" / Path(q["file_path"]).parent).mkdir(parents=True, exist_ok=True)
-            shutil.copy(world / q["file_path"], dst / "queries" / q["file_path"])
+            _pack_image(world / q["file_path"], dst / "queries" / q["file_path"])
             keep.append(q)
     world_meta = {
         "map": {**world_map, "submaps": [{**entries[0], "path": submap}]},
@@ -80,7 +97,8 @@ def submap_name(src: Path) -> str:
 
 
 def unpack(srcs: list[Path], world: Path) -> None:
-    """Unpack the bundles `srcs` as the world `world` (its map.json and queries.json written anew)."""
+    """Unpack the bundles `srcs` into the world `world`: their submaps join those it holds (one
+    already there is replaced), and its map.json and queries.json list them all."""
     from reloc.mvs.priors import write_exact_priors
 
     metas = [json.loads((src / "world.json").read_text()) for src in srcs]
@@ -92,6 +110,7 @@ def unpack(srcs: list[Path], world: Path) -> None:
         shutil.copytree(src, dst, dirs_exist_ok=True, ignore=shutil.ignore_patterns("queries", "world.json"))
         if (src / "queries").is_dir():
             shutil.copytree(src / "queries", world, dirs_exist_ok=True)
+        _unpack_images(dst)
         meta = json.loads((dst / "transforms.json").read_text())
         (dst / "gt_depth").mkdir(exist_ok=True)
         for f in meta["frames"]:
@@ -102,15 +121,28 @@ def unpack(srcs: list[Path], world: Path) -> None:
             np.save(dst / f["gt_depth_file_path"], depth.astype(np.float32))
         (dst / "transforms.json").write_text(json.dumps(meta, indent=1))
         write_exact_priors(dst)
-    # A query's relevance list, most-overlapping first, cut to the unpacked submaps.
-    queries = {q["name"]: q for meta in metas for q in meta["queries"]["queries"]}
-    for q in queries.values():
-        q["relevant_submaps"] = [s for s in q["relevant_submaps"] if s in names]
-    world_map = {**metas[0]["map"], "submaps": [m["map"]["submaps"][0] for m in metas]}
-    subset = f"queries relevant to {', '.join(names)}"
-    (world / "map.json").write_text(json.dumps(world_map, indent=1))
+    _unpack_images(world / "queries")
+    held_map = json.loads((world / "map.json").read_text()) if (world / "map.json").is_file() else metas[0]["map"]
+    held = json.loads((world / "queries.json").read_text())["queries"] if (world / "queries.json").is_file() else []
+    entries = [e for e in held_map["submaps"] if e["name"] not in names] + [m["map"]["submaps"][0] for m in metas]
+    present = [e["name"] for e in entries]
+    queries = {q["name"]: q for q in held} | {
+        q["name"]: {**q, "world_relevant_submaps": q["relevant_submaps"]}
+        for m in metas
+        for q in m["queries"]["queries"]
+    }
+    for q in queries.values():  # the packed world's relevance list, most-overlapping first, cut to the world's
+        q["relevant_submaps"] = [s for s in q["world_relevant_submaps"] if s in present]
+    (world / "map.json").write_text(json.dumps({**held_map, "submaps": entries}, indent=1))
     (world / "queries.json").write_text(
-        json.dumps({**metas[0]["queries"], "queries": list(queries.values()), "bundle_subset": subset}, indent=1)
+        json.dumps(
+            {
+                **metas[0]["queries"],
+                "queries": list(queries.values()),
+                "bundle_subset": f"queries relevant to {', '.join(present)}",
+            },
+            indent=1,
+        )
     )
 
 

@@ -19,7 +19,8 @@
 #   pnp            benchmarks.pnp_matchers: ALIKED + LightGlue on the GPU, on $WORK/world
 #   throughput     benchmarks.train_throughput: reloc-train with K = $KS (default "1 2 3 4") runs of
 #                  $METHOD (default regsplatfacto) on one GPU at once, $STEPS steps each (the paper's
-#                  schedule scaled), on the world of the bundles $SUBMAPS ($WORK/map, one submap a run)
+#                  schedule scaled), on the submaps $SUBMAPS of $WORK/map (one a run), which holds
+#                  the bundles unpacked by earlier jobs and those of this wheelhouse
 # Settings: WHEELHOUSE, OUT (default outputs/gpu), SUBMAP (default submap_010), STEPS, SET, MODULES,
 # SIXDGS_ARGS, SUBMAPS, KS, METHOD, DEV (default cuda), PY (default python3), WORK (default /tmp/reloc-gpu);
 # TIME_LIMIT_S: when set, each step gets what is left of it, so a job's time limit cuts the last step
@@ -81,12 +82,17 @@ while [ $# -gt 0 ]; do
            --device "$DEV" --json "$OUT/pnp_gpu.json" ;;
     throughput) need_wheelhouse throughput
                 [ -n "${SUBMAPS:-}" ] || { echo "throughput needs SUBMAPS (bundles under $WH/bundles)" >&2; exit 2; }
-                names=""; bundles=""
-                for s in $SUBMAPS; do names="$names $s"; bundles="$bundles $WH/bundles/$s"; done
+                # Bundles join $WORK/map as they come: a job may bring some and find the others unpacked.
+                bundles=""
+                for s in $SUBMAPS; do
+                  [ -d "$WORK/map/$s" ] && continue
+                  [ -d "$WH/bundles/$s" ] || { echo "throughput: no bundle $WH/bundles/$s and no $WORK/map/$s" >&2; exit 1; }
+                  bundles="$bundles $WH/bundles/$s"
+                done
                 # shellcheck disable=SC2086  # the lists hold several words
-                [ -f "$WORK/map/map.json" ] || "$PY" -m benchmarks.gpu.bundle unpack $bundles "$WORK/map" || exit 1
+                [ -z "$bundles" ] || "$PY" -m benchmarks.gpu.bundle unpack $bundles "$WORK/map" || exit 1
                 # shellcheck disable=SC2086
-                step throughput "$PY" -m benchmarks.train_throughput --map "$WORK/map" --submaps $names \
+                step throughput "$PY" -m benchmarks.train_throughput --map "$WORK/map" --submaps $SUBMAPS \
                   --ks ${KS:-1 2 3 4} --method "${METHOD:-regsplatfacto}" --steps "${STEPS:-20000}" \
                   --device "$DEV" --out "$WORK/throughput" --json "$OUT/throughput.json" ;;
     *) echo "unknown step $1 (build, parity, loss-graph, train METHOD, sixdgs-s3li, sixdgs-demo, pnp, throughput)" >&2; exit 2 ;;
