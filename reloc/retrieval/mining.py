@@ -1,0 +1,175 @@
+"""Which views of a map see the same ground, from the map's own poses and depth: the positives a
+descriptor adapted to the map trains on, and the far-apart pairs that can serve as its negatives.
+
+The rule is `reloc-synth`'s relevance (reloc/world/overlap.py) with the keyframes' depth maps in
+place of the terrain. An anchor view's ground between `near` and `far` metres is sampled on a pixel
+grid (`overlap.query_points`); a point counts as seen by a keyframe when it projects into the
+keyframe's image, in front of it and within `2 far` of it, and the keyframe's own depth at that
+pixel agrees with the point's within `depth_tol` (relative): a z-buffer test instead of a ray cast,
+so it needs no terrain, only what a real map has (MVS or LiDAR depth). A submap's overlap is the
+share of the anchor's points that at least one of its keyframes sees; a keyframe is covisible when
+it alone sees at least `covisible_min` of them with its optical axis within `max_angle_deg` of the
+anchor's.
+
+    kfs = map_views(MAP, depth="mvs")                      # every keyframe of every submap, world frame
+    cfg = MiningConfig()
+    shares = seen_shares(anchor, kfs, cfg)                 # [len(kfs)] share of the anchor's ground each sees
+    seen = seen_matrix(kfs, cfg)                           # [N, N] the same for every keyframe as anchor
+    pairs = covisible_pairs(kfs, seen, cfg)                # (anchor, positive), across submaps too
+    far = far_pairs(kfs, seen, min_distance_m=50)          # candidate negatives: nothing shared, far apart
+    hard = hard_negatives(far, descriptors, per_anchor=5)  # those the descriptor confuses most
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from reloc.world.overlap import query_points, view_angle_deg
+from splatmap.camera import c2w_cv_from_gl, project_points
+from splatmap.mapdata import load_map
+from splatmap.submap import load_submap
+
+
+@dataclass(frozen=True)
+class MiningConfig:
+    near: float = 3.0
+    """Metres: the anchor's ground nearer than this does not count (reloc-synth's `overlap_range`)."""
+    far: float = 20.0
+    """Metres: nor farther than this."""
+    depth_tol: float = 0.05
+    """Relative depth difference under which a keyframe's depth map shows the point itself."""
+    covisible_min: float = 0.5
+    """Share of the anchor's ground a covisible keyframe sees (reloc-synth's covisible rule)."""
+    max_angle_deg: float = 45.0
+    """Largest angle between the optical axes of covisible views."""
+    min_points: int = 20
+    """An anchor with fewer ground points in range sees nothing in common with any view."""
+
+
+@dataclass(frozen=True)
+class View:
+    """A calibrated view with depth, in the map's world frame."""
+
+    submap: str
+    name: str
+    c2w_cv: np.ndarray
+    """[4, 4] camera-to-world, OpenCV axes."""
+    K: np.ndarray
+    """[3, 3]"""
+    depth: np.ndarray
+    """[H, W] z-depth, metres; 0 where unknown."""
+
+
+def map_views(map_root: Path, depth: Literal["mvs", "gt"] = "mvs") -> list[View]:
+    """Every keyframe of every submap of the map, with its MVS depth prior (`reloc-mvs`) or, on
+    synthetic worlds, its exact depth; raises naming the keyframe that has none."""
+    views = []
+    for entry in load_map(map_root):
+        for kf in load_submap(entry.path, check_images=False).keyframes:
+            path = kf.depth_path if depth == "mvs" else kf.gt_depth_path
+            if path is None:
+                fix = "run reloc-mvs first" if depth == "mvs" else "only synthetic worlds have exact depth"
+                raise FileNotFoundError(
+                    f"{entry.path / 'transforms.json'}: keyframe {kf.name} has no {depth} depth ({fix})"
+                )
+            c2w_cv = entry.T_world_submap @ c2w_cv_from_gl(kf.c2w_gl)
+            views.append(View(entry.name, kf.name, c2w_cv, kf.intrinsics.K(), np.load(path).astype(np.float32)))
+    return views
+
+
+def seen_masks(anchor: View, views: list[View], cfg: MiningConfig) -> np.ndarray:
+    """`[len(views), M]` bool: which of `anchor`'s M ground points (its pixel grid between `near`
+    and `far`; M = 0 when fewer than `min_points`) each view sees (`points_seen_by`); views beyond
+    reloc-synth's reach of `2 far + 10` m see none."""
+    pts = query_points(anchor.c2w_cv, anchor.K, anchor.depth, cfg.near, cfg.far)
+    if len(pts) < cfg.min_points:
+        pts = pts[:0]
+    masks = np.zeros((len(views), len(pts)), bool)
+    centre = anchor.c2w_cv[:3, 3]
+    for i, v in enumerate(views):
+        if len(pts) and np.linalg.norm(v.c2w_cv[:3, 3] - centre) <= 2 * cfg.far + 10:
+            masks[i] = points_seen_by(pts, v, cfg)
+    return masks
+
+
+def seen_shares(anchor: View, views: list[View], cfg: MiningConfig) -> np.ndarray:
+    """`[len(views)]`: the share of `anchor`'s ground that each view sees."""
+    masks = seen_masks(anchor, views, cfg)
+    return masks.mean(axis=1) if masks.shape[1] else np.zeros(len(views))
+
+
+def points_seen_by(points: np.ndarray, view: View, cfg: MiningConfig) -> np.ndarray:
+    """Whether each world point `[M, 3]` shows in `view`: inside its image, in front of it, within
+    `2 far` of it, and its depth map at the pixel within `depth_tol` of the point's depth."""
+    h, w = view.depth.shape
+    inside, u, v, z = project_points(points, view.c2w_cv, view.K, w, h)
+    inside &= np.linalg.norm(points - view.c2w_cv[:3, 3], axis=1) <= 2 * cfg.far
+    seen = np.zeros(len(points), bool)
+    idx = np.flatnonzero(inside)
+    d = view.depth[v[idx].astype(int), u[idx].astype(int)]
+    seen[idx] = (d > 0) & (np.abs(d - z[idx]) <= cfg.depth_tol * z[idx])
+    return seen
+
+
+def submap_overlaps(anchor: View, views: list[View], cfg: MiningConfig) -> dict[str, float]:
+    """Per submap, the share of `anchor`'s ground that at least one of its keyframes sees (submaps
+    seeing none left out): reloc-synth's `relevant_submaps` rule, from depth maps."""
+    masks = seen_masks(anchor, views, cfg)
+    overlaps = {}
+    for submap in dict.fromkeys(v.submap for v in views):
+        union = masks[[v.submap == submap for v in views]].any(axis=0)
+        if union.any():
+            overlaps[submap] = float(union.mean())
+    return overlaps
+
+
+def covisible(anchor: View, views: list[View], shares: np.ndarray, cfg: MiningConfig) -> np.ndarray:
+    """`[len(views)]` bool: the views covisible with `anchor` (see the module docstring)."""
+    angles = np.array([view_angle_deg(v.c2w_cv, anchor.c2w_cv) for v in views])
+    return (shares >= cfg.covisible_min) & (angles <= cfg.max_angle_deg)
+
+
+def seen_matrix(views: list[View], cfg: MiningConfig) -> np.ndarray:
+    """`[N, N]`: row i, the share of view i's ground that each view sees (the diagonal: itself)."""
+    return np.stack([seen_shares(a, views, cfg) for a in views])
+
+
+def covisible_pairs(views: list[View], seen: np.ndarray, cfg: MiningConfig) -> list[tuple[int, int]]:
+    """Positive pairs `(anchor i, positive j)`, i != j: view j covisible with view i (`seen` from
+    `seen_matrix`), in one submap or across two. Directed, as retrieval is: a keyframe ahead on the
+    path sees little of the ground just in front of the one behind it, which sees most of its."""
+    pairs = []
+    for i, a in enumerate(views):
+        row = covisible(a, views, seen[i], cfg)
+        row[i] = False
+        pairs += [(i, int(j)) for j in np.flatnonzero(row)]
+    return pairs
+
+
+def far_pairs(views: list[View], seen: np.ndarray, min_distance_m: float) -> list[tuple[int, int]]:
+    """Candidate negatives `(i, j)`, i < j: views at least `min_distance_m` apart that share no
+    ground either way; a miner ranks them by how alike the current descriptor finds them."""
+    centres = np.stack([v.c2w_cv[:3, 3] for v in views])
+    dist = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
+    apart = (dist >= min_distance_m) & (seen == 0) & (seen.T == 0)
+    return [(int(i), int(j)) for i, j in zip(*np.nonzero(np.triu(apart, 1)), strict=True)]
+
+
+def hard_negatives(far: list[tuple[int, int]], descriptors: np.ndarray, per_anchor: int) -> list[tuple[int, int]]:
+    """For each anchor, the `per_anchor` views among its candidate negatives `far` (`far_pairs`,
+    taken both ways) that the descriptor finds most alike (unit descriptors `[N, D]`, cosine), most
+    alike first: the far-apart places the current descriptor confuses."""
+    others: dict[int, list[int]] = {}
+    for i, j in far:
+        others.setdefault(i, []).append(j)
+        others.setdefault(j, []).append(i)
+    chosen = []
+    for i in sorted(others):
+        js = np.array(others[i])
+        order = np.argsort(-(descriptors[js] @ descriptors[i]), kind="stable")[:per_anchor]
+        chosen += [(i, int(j)) for j in js[order]]
+    return chosen
