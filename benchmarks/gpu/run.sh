@@ -23,6 +23,8 @@
 #                  the bundles unpacked by earlier jobs and those of this wheelhouse
 # Settings: WHEELHOUSE, OUT (default outputs/gpu), SUBMAP (default submap_010), STEPS, SET, MODULES,
 # SIXDGS_ARGS, SUBMAPS, KS, METHOD, DEV (default cuda), PY (default python3), WORK (default /tmp/reloc-gpu);
+# COMMIT: the code's commit for environment.txt, where the copy's git history is not the code's own
+# (default: git rev-parse, else the wheelhouse's commit.txt);
 # TIME_LIMIT_S: when set, each step gets what is left of it, so a job's time limit cuts the last step
 # short instead of the whole job; SKIP_INSTALL=1: use the current Python environment, only unpacking
 # the bundle (a dry run on a CPU machine with the project's environment and DEV=cpu).
@@ -34,7 +36,7 @@ OUT=${OUT:-outputs/gpu}
 WH=${WHEELHOUSE:-}
 mkdir -p "$OUT" || exit 1
 { date -u +"date: %Y-%m-%d %H:%M UTC"
-  echo "code: $(git rev-parse --short HEAD 2>/dev/null || cat "$WH/commit.txt" 2>/dev/null)"
+  echo "code: ${COMMIT:-$(git rev-parse --short HEAD 2>/dev/null || cat "$WH/commit.txt" 2>/dev/null)}"
   if command -v nvidia-smi >/dev/null; then nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader; fi
   "$PY" -c 'import sys, torch; print("python", sys.version.split()[0], "torch", torch.__version__)' 2>/dev/null
 } | tee "$OUT/environment.txt"
