@@ -166,3 +166,25 @@ def test_bundles_unpack_as_one_world_that_validates(tiny_world, tmp_path):
         assert json.loads((apart / f).read_text()) == json.loads((world / f).read_text()), f
     with pytest.raises(SystemExit, match="a submap given twice"):
         unpack([tmp_path / "bundles" / names[0]] * 2, tmp_path / "again")
+
+
+def test_a_slimmed_wheel_installs_with_pip_and_keeps_only_what_is_kept(tmp_path):
+    from benchmarks.gpu.slim_wheel import slim
+
+    wheel = tmp_path / "wh" / "tinypkg-0.1-py3-none-any.whl"
+    wheel.parent.mkdir()
+    with zipfile.ZipFile(wheel, "w") as z:
+        z.writestr("tinypkg/__init__.py", "from pathlib import Path\nHERE = Path(__file__).parent\n")
+        for name in ("a.bin", "b.bin", "c.bin"):
+            z.writestr(f"tinypkg/weights/{name}", name * 1000)
+        z.writestr("tinypkg-0.1.dist-info/METADATA", "Metadata-Version: 2.1\nName: tinypkg\nVersion: 0.1\n")
+        z.writestr("tinypkg-0.1.dist-info/WHEEL", "Wheel-Version: 1.0\nRoot-Is-Purelib: true\nTag: py3-none-any\n")
+        z.writestr("tinypkg-0.1.dist-info/RECORD", "stale,,\n")
+    out = slim(wheel, tmp_path / "slim", drop=["tinypkg/weights/*"], keep=["tinypkg/weights/b.bin"])
+    site = tmp_path / "site"
+    pip = [sys.executable, "-m", "pip", "install", "-q", "--no-index", "--no-deps", "--target", str(site), str(out)]
+    subprocess.run(pip, check=True, capture_output=True)
+    assert sorted(p.name for p in (site / "tinypkg" / "weights").iterdir()) == ["b.bin"]
+    assert (site / "tinypkg" / "weights" / "b.bin").read_text() == "b.bin" * 1000
+    with pytest.raises(SystemExit, match="nothing matches --keep"):
+        slim(wheel, tmp_path / "slim2", drop=["tinypkg/weights/*"], keep=["tinypkg/weights/z.bin"])
