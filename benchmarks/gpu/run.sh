@@ -20,7 +20,7 @@
 #   throughput     benchmarks.train_throughput: reloc-train with K = $KS (default "1 2 3 4") runs of
 #                  $METHOD (default regsplatfacto) on one GPU at once, $STEPS steps each (the paper's
 #                  schedule scaled), on the submaps $SUBMAPS of $WORK/map (one a run), which holds
-#                  the bundles unpacked by earlier jobs and those of this wheelhouse
+#                  the bundles unpacked there earlier and those of this wheelhouse
 # Settings: WHEELHOUSE, OUT (default outputs/gpu), SUBMAP (default submap_010), STEPS, SET, MODULES,
 # SIXDGS_ARGS, SUBMAPS, KS, METHOD, DEV (default cuda), PY (default python3), WORK (default /tmp/reloc-gpu);
 # COMMIT: the code's commit for environment.txt, where the copy's git history is not the code's own
@@ -84,7 +84,7 @@ while [ $# -gt 0 ]; do
            --device "$DEV" --json "$OUT/pnp_gpu.json" ;;
     throughput) need_wheelhouse throughput
                 [ -n "${SUBMAPS:-}" ] || { echo "throughput needs SUBMAPS (bundles under $WH/bundles)" >&2; exit 2; }
-                # Bundles join $WORK/map as they come: a job may bring some and find the others unpacked.
+                # Only the bundles $WORK/map lacks are unpacked into it.
                 bundles=""
                 for s in $SUBMAPS; do
                   [ -d "$WORK/map/$s" ] && continue
