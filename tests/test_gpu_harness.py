@@ -56,21 +56,21 @@ def test_a_broken_so_stops_with_the_fix_when_gsplat_has_no_sources(tmp_path):
     assert not (site / "gsplat" / "csrc").exists()
 
 
-def _wheelhouse(tmp_path: Path) -> Path:
-    """A wheelhouse as wheelhouse.sh lays it out, holding one pure-Python wheel."""
-    wh = tmp_path / "wheelhouse"
+def _wheelhouse(tmp_path: Path, name: str = "tinypkg", value: int = 42) -> Path:
+    """A wheelhouse as wheelhouse.sh lays it out, holding one pure-Python wheel `name` 0.1."""
+    wh = tmp_path / f"wheelhouse_{name}"
     (wh / "wheels").mkdir(parents=True)
     files = {
-        "tinypkg/__init__.py": "VALUE = 42\n",
-        "tinypkg-0.1.dist-info/METADATA": "Metadata-Version: 2.1\nName: tinypkg\nVersion: 0.1\n",
-        "tinypkg-0.1.dist-info/WHEEL": "Wheel-Version: 1.0\nGenerator: test\nRoot-Is-Purelib: true\n"
+        f"{name}/__init__.py": f"VALUE = {value}\n",
+        f"{name}-0.1.dist-info/METADATA": f"Metadata-Version: 2.1\nName: {name}\nVersion: 0.1\n",
+        f"{name}-0.1.dist-info/WHEEL": "Wheel-Version: 1.0\nGenerator: test\nRoot-Is-Purelib: true\n"
         "Tag: py3-none-any\n",
     }
-    files["tinypkg-0.1.dist-info/RECORD"] = "".join(f"{n},,\n" for n in [*files, "tinypkg-0.1.dist-info/RECORD"])
-    with zipfile.ZipFile(wh / "wheels" / "tinypkg-0.1-py3-none-any.whl", "w") as z:
-        for name, text in files.items():
-            z.writestr(name, text)
-    (wh / "requirements.txt").write_text("# a comment, as in benchmarks/gpu/requirements.txt\ntinypkg==0.1\n")
+    files[f"{name}-0.1.dist-info/RECORD"] = "".join(f"{n},,\n" for n in [*files, f"{name}-0.1.dist-info/RECORD"])
+    with zipfile.ZipFile(wh / "wheels" / f"{name}-0.1-py3-none-any.whl", "w") as z:
+        for path, text in files.items():
+            z.writestr(path, text)
+    (wh / "requirements.txt").write_text(f"# a comment, as in benchmarks/gpu/requirements.txt\n{name}==0.1\n")
     return wh
 
 
@@ -92,9 +92,20 @@ def test_install_puts_the_wheelhouse_on_the_path_without_an_index(tmp_path):
     assert out.returncode == 0, out.stderr
     value, path = out.stdout.split()
     assert value == "42" and Path(path).resolve().is_relative_to((work / "site").resolve())
-    assert (work / "site" / ".installed").exists()
     (wh / "wheels" / "tinypkg-0.1-py3-none-any.whl").unlink()  # sourced again, it installs nothing
     assert _bash(check, WHEELHOUSE=str(wh), WORK=str(work)).returncode == 0
+
+
+def test_a_second_wheelhouse_adds_its_packages_to_the_site(tmp_path):
+    """Jobs whose inputs are size-limited bring the packages in parts: each part installs once, and
+    what an earlier part installed stays importable."""
+    work = tmp_path / "work"
+    first, second = _wheelhouse(tmp_path), _wheelhouse(tmp_path, "otherpkg", 7)
+    assert _bash(". benchmarks/gpu/install.sh", WHEELHOUSE=str(first), WORK=str(work)).returncode == 0
+    both = '. benchmarks/gpu/install.sh && "$PY" -c "import tinypkg, otherpkg; print(tinypkg.VALUE, otherpkg.VALUE)"'
+    out = _bash(both, WHEELHOUSE=str(second), WORK=str(work), PIP_INDEX_URL="http://127.0.0.1:9/unreachable")
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["42", "7"]
 
 
 def test_install_names_wheelhouse_sh_when_there_is_no_wheelhouse(tmp_path):

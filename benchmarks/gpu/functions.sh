@@ -7,6 +7,16 @@ unpack_world() {  # unpack_world BUNDLE WORLD SUBMAP: the one-submap world WORLD
   rm -rf "$2"  # it may hold another bundle's world
   "$PY" -m benchmarks.gpu.bundle unpack "$1" "$2" >/dev/null
 }
+unpack_map() {  # unpack_map WHEELHOUSE SUBMAP...: add to the world $WORK/map the bundles of those it lacks
+  local wh=$1 bundles="" s; shift
+  for s in "$@"; do
+    [ -d "$WORK/map/$s" ] && continue
+    [ -d "$wh/bundles/$s" ] || { echo "no bundle $wh/bundles/$s and no $WORK/map/$s" >&2; return 1; }
+    bundles="$bundles $wh/bundles/$s"
+  done
+  # shellcheck disable=SC2086  # several bundles
+  [ -z "$bundles" ] || "$PY" -m benchmarks.gpu.bundle unpack $bundles "$WORK/map" >/dev/null
+}
 gsplat_build_to() {  # JIT-build gsplat's CUDA extension (timed) and copy it to $1/gsplat_cuda.so
   "$PY" benchmarks/gpu/prebuilt_gsplat.py build "$1/gsplat_cuda.so"
 }

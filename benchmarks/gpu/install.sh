@@ -4,7 +4,9 @@
 #   pip install --no-index --no-deps --find-links $WHEELHOUSE/wheels -r $WHEELHOUSE/requirements.txt
 # makes gsplat load $WHEELHOUSE/gsplat_cuda.so when there and it renders (else gsplat JIT-builds its
 # extension into $WORK/ext on first use), unpacks the bundle $WHEELHOUSE/bundles/$SUBMAP as the
-# one-submap world $WORK/world, and exports PYTHONPATH. Sourcing it again skips what is done.
+# one-submap world $WORK/world, and exports PYTHONPATH. Sourcing it again skips what is done; another
+# wheelhouse (other requirements, e.g. one made with wheelhouse.sh's ONLY) adds its packages to the
+# same site, so jobs with a size limit on their inputs can bring the packages in parts.
 # SKIP_INSTALL=1 uses the current Python environment as it is (no pip, no prebuilt .so) and only
 # unpacks the bundle: a dry run on a machine with the project's environment.
 # See benchmarks/gpu/README.md.
@@ -17,10 +19,11 @@ else
     echo "WHEELHOUSE=${WHEELHOUSE:-} holds no requirements.txt: build one with benchmarks/gpu/wheelhouse.sh" >&2
     return 1
   fi
-  if [ ! -e "$WORK/site/.installed" ]; then
+  marker=$WORK/site/.installed-$(sha1sum < "$WHEELHOUSE/requirements.txt" | cut -c1-12)
+  if [ ! -e "$marker" ]; then
     "$PY" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$WORK/site" \
       --find-links "$WHEELHOUSE/wheels" -r "$WHEELHOUSE/requirements.txt" || return 1
-    touch "$WORK/site/.installed"
+    touch "$marker"
   fi
   export PYTHONPATH=$WORK/site:$PWD
   # The plugin is on PYTHONPATH, not installed, so nerfstudio's entry points cannot find it: name its

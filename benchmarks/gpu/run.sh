@@ -21,8 +21,15 @@
 #                  $METHOD (default regsplatfacto) on one GPU at once, $STEPS steps each (the paper's
 #                  schedule scaled), on the submaps $SUBMAPS of $WORK/map (one a run), which holds
 #                  the bundles unpacked there earlier and those of this wheelhouse
+#   revisits       reloc-train of $METHODS (default "regsplatfacto-photo regsplatfacto") on the submaps
+#                  $SUBMAPS of $WORK/map with the paper's profile, $STEPS steps, $K (default 2) runs on the
+#                  GPU at once, each with its paper-sized 6DGS module; then reloc-recon (Table I) and
+#                  reloc-eval with oracle retrieval and $EVAL_METHODS. A job cut short (TIME_LIMIT_S)
+#                  stops the training as Ctrl-C does; the step run again resumes it, then evaluates
+#                  (the evaluation resumes too). $TRAIN_ARGS and $EVAL_ARGS add options
 # Settings: WHEELHOUSE, OUT (default outputs/gpu), SUBMAP (default submap_010), STEPS, SET, MODULES,
-# SIXDGS_ARGS, SUBMAPS, KS, METHOD, DEV (default cuda), PY (default python3), WORK (default /tmp/reloc-gpu);
+# SIXDGS_ARGS, SUBMAPS, KS, METHOD, METHODS, K, EVAL_METHODS, TRAIN_ARGS, EVAL_ARGS, DEV (default
+# cuda), PY (default python3), WORK (default /tmp/reloc-gpu);
 # COMMIT: the code's commit for environment.txt, where the copy's git history is not the code's own
 # (default: git rev-parse, else the wheelhouse's commit.txt);
 # TIME_LIMIT_S: when set, each step gets what is left of it, so a job's time limit cuts the last step
@@ -32,6 +39,7 @@ set -u
 . benchmarks/gpu/functions.sh
 . benchmarks/gpu/install.sh || exit 1
 DEV=${DEV:-cuda}
+export COLUMNS=${COLUMNS:-160}  # rich tables in the logs at full width
 OUT=${OUT:-outputs/gpu}
 WH=${WHEELHOUSE:-}
 mkdir -p "$OUT" || exit 1
@@ -41,18 +49,19 @@ mkdir -p "$OUT" || exit 1
   "$PY" -c 'import sys, torch; print("python", sys.version.split()[0], "torch", torch.__version__)' 2>/dev/null
 } | tee "$OUT/environment.txt"
 
-step() {  # step NAME CMD...: CMD's output to $OUT/NAME.log, cut at TIME_LIMIT_S less RESERVE_S when set
-  local name=$1; shift
+step() {  # step NAME CMD...: CMD's output to $OUT/NAME.log, cut at TIME_LIMIT_S less RESERVE_S when set; CMD's status
+  local name=$1 rc; shift
   if [ -n "${TIME_LIMIT_S:-}" ]; then
     local limit=$(( TIME_LIMIT_S - SECONDS - ${RESERVE_S:-0} ))
-    [ "$limit" -gt 0 ] || { echo "== $name skipped: TIME_LIMIT_S reached"; return; }
+    [ "$limit" -gt 0 ] || { echo "== $name skipped: TIME_LIMIT_S reached"; return 124; }
     echo "== $name ($limit s left)"
-    timeout "$limit" "$@" > "$OUT/$name.log" 2>&1
+    # INT=1: stopped with SIGINT (a Ctrl-C), for commands that stop cleanly and resume later.
+    timeout ${INT:+-s INT -k 60} "$limit" "$@" > "$OUT/$name.log" 2>&1
   else
     echo "== $name"
     "$@" > "$OUT/$name.log" 2>&1
   fi
-  echo "$name rc=$?"; tail -n 14 "$OUT/$name.log"
+  rc=$?; echo "$name rc=$rc"; tail -n 14 "$OUT/$name.log"; return $rc
 }
 last_run() { ls -t "$WORK"/runs/"$SUBMAP"/regsplatfacto/*/config.yml 2>/dev/null | head -1; }
 need_wheelhouse() { [ -n "$WH" ] || { echo "$1 needs WHEELHOUSE" >&2; exit 1; }; }
@@ -82,22 +91,40 @@ while [ $# -gt 0 ]; do
                  done ;;
     pnp) step pnp "$PY" -m benchmarks.pnp_matchers --world "$WORK/world" --matchers aliked-lightglue \
            --device "$DEV" --json "$OUT/pnp_gpu.json" ;;
-    throughput) need_wheelhouse throughput
-                [ -n "${SUBMAPS:-}" ] || { echo "throughput needs SUBMAPS (bundles under $WH/bundles)" >&2; exit 2; }
-                # Only the bundles $WORK/map lacks are unpacked into it.
-                bundles=""
-                for s in $SUBMAPS; do
-                  [ -d "$WORK/map/$s" ] && continue
-                  [ -d "$WH/bundles/$s" ] || { echo "throughput: no bundle $WH/bundles/$s and no $WORK/map/$s" >&2; exit 1; }
-                  bundles="$bundles $WH/bundles/$s"
-                done
+    throughput) [ -n "${SUBMAPS:-}" ] || { echo "throughput needs SUBMAPS (bundles under $WH/bundles)" >&2; exit 2; }
                 # shellcheck disable=SC2086  # the lists hold several words
-                [ -z "$bundles" ] || "$PY" -m benchmarks.gpu.bundle unpack $bundles "$WORK/map" || exit 1
+                unpack_map "$WH" $SUBMAPS || exit 1
                 # shellcheck disable=SC2086
                 step throughput "$PY" -m benchmarks.train_throughput --map "$WORK/map" --submaps $SUBMAPS \
                   --ks ${KS:-1 2 3 4} --method "${METHOD:-regsplatfacto}" --steps "${STEPS:-20000}" \
                   --device "$DEV" --out "$WORK/throughput" --json "$OUT/throughput.json" ;;
-    *) echo "unknown step $1 (build, parity, loss-graph, train METHOD, sixdgs-s3li, sixdgs-demo, pnp, throughput)" >&2; exit 2 ;;
+    revisits) [ -n "${SUBMAPS:-}" ] || { echo "revisits needs SUBMAPS (bundles under $WH/bundles)" >&2; exit 2; }
+              # shellcheck disable=SC2086
+              unpack_map "$WH" $SUBMAPS || exit 1
+              # reloc-train resumes what an earlier job left (a run from its latest checkpoint), so a
+              # job limit only splits the work: SIGINT stops it as Ctrl-C does, losing no checkpoint.
+              # shellcheck disable=SC2086
+              INT=1 step revisits_train "$PY" -m reloc.cli.train --map "$WORK/map" --submaps $SUBMAPS \
+                --methods ${METHODS:-regsplatfacto-photo regsplatfacto} --profile paper --steps "${STEPS:-20000}" \
+                --jobs-per-gpu "${K:-2}" --checkpoints 40 --device "$DEV" --out "$WORK/revisits" ${TRAIN_ARGS:-}
+              trained=$?
+              cp "$WORK/revisits/index.json" "$OUT/revisits_index.json" 2>/dev/null
+              [ "$trained" = 0 ] || { echo "revisits: training not finished (rc=$trained); the step again resumes it"; shift; continue; }
+              # Table I of every run (held-out keyframes, Chamfer to the LiDAR), then the ladder's rung
+              # without retrieval errors: each query against its relevant submaps only.
+              configs=$("$PY" -c 'import sys; from pathlib import Path; from reloc.train.runs import finished_runs
+print(*finished_runs(Path(sys.argv[1])).values())' "$WORK/revisits") || exit 1
+              # shellcheck disable=SC2086
+              [ -f "$WORK/revisits_recon.json" ] || step revisits_recon "$PY" -m reloc.cli.recon --checkpoints $configs \
+                --out "$WORK/revisits_recon.json" || { shift; continue; }
+              cp "$WORK/revisits_recon.json" "$OUT/"
+              # shellcheck disable=SC2086
+              INT=1 step revisits_eval "$PY" -m reloc.cli.eval --map "$WORK/map" --runs "$WORK/revisits" \
+                --recon "$WORK/revisits_recon.json" \
+                --eval.retrieval oracle --eval.methods ${EVAL_METHODS:-6dgs-paper 6dgs-improved pnp pnp-refined novel-pnp novel-pnp-refined} \
+                --eval.device "$DEV" --out "$WORK/revisits_eval" ${EVAL_ARGS:-}
+              for f in summary.json report.md pose_errors_per_rank.png; do cp "$WORK/revisits_eval/$f" "$OUT/revisits_$f" 2>/dev/null; done ;;
+    *) echo "unknown step $1 (build, parity, loss-graph, train METHOD, sixdgs-s3li, sixdgs-demo, pnp, throughput, revisits)" >&2; exit 2 ;;
   esac
   shift
 done
