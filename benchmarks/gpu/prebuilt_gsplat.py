@@ -6,8 +6,8 @@
 `build` imports gsplat's extension, which JIT-compiles it on first use (into TORCH_EXTENSIONS_DIR) and
 loads it against torch's libraries, so a `.so` that comes out also links (build_gsplat.sh runs it on a
 machine without a GPU; run.sh's `build` step on the GPU machine). `use`: gsplat first tries
-`from gsplat import csrc` (its ahead-of-time build); this writes a `gsplat/csrc` package that loads the
-given .so (built for the same torch and CUDA) under its own module name, `gsplat_cuda`, then renders a
+`from gsplat import csrc` (its ahead-of-time build); this writes a `gsplat/csrc` package that loads a
+copy of the given .so (built for the same torch and CUDA) under its own module name, `gsplat_cuda`, then renders a
 few Gaussians with it. If that fails (a .so built elsewhere that does not load or run here), it removes
 the `gsplat/csrc` package again so that gsplat falls back to its JIT build, and exits 1 when the
 installed gsplat has no CUDA sources to build from.
@@ -63,9 +63,12 @@ print(f"gsplat's extension renders: alpha max {alpha.max().item():.3f}")
 def use(site: Path, so: Path) -> None:
     pkg = site / "gsplat" / "csrc"
     pkg.mkdir(exist_ok=True)
-    (pkg / "__init__.py").write_text(SHIM.format(so=str(so.resolve())))
+    # A copy inside the site: the wheelhouse it came from need not outlive the installation.
+    local = pkg / "gsplat_cuda.so"
+    shutil.copy(so, local)
+    (pkg / "__init__.py").write_text(SHIM.format(so=str(local.resolve())))
     if subprocess.run([sys.executable, "-c", RENDER_TEST], check=False).returncode == 0:
-        print(f"gsplat will load {so.resolve()}")
+        print(f"gsplat will load {local.resolve()} (from {so})")
         return
     shutil.rmtree(pkg)
     if not list((site / "gsplat" / "cuda" / "csrc").glob("*.cu")):
