@@ -88,13 +88,28 @@ def split_config_flags(argv: Sequence[str]) -> tuple[list[Path], list[str]]:
     return files, rest
 
 
-def cli(cls: type[T], description: str, args: Sequence[str] | None = None) -> T:
-    """`tyro.cli(cls)` with `--config FILE.yaml` (see the module's docstring). `args`: default sys.argv[1:]."""
+NOTE = "\n\n--config FILE.yaml: options from a YAML file (configs/ holds examples); later flags override it."
+
+
+def _file_args(args: Sequence[str], cls: type) -> list[str]:
+    """`args` with each `--config FILE` replaced by the options it stands for (placed first)."""
     try:
-        files, rest = split_config_flags(sys.argv[1:] if args is None else args)
-        from_files = [a for f in files for a in config_args(f, cls)]
+        files, rest = split_config_flags(args)
+        return [*(a for f in files for a in config_args(f, cls)), *rest]
     except ConfigFileError as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)
-    note = "\n\n--config FILE.yaml: options from a YAML file (configs/ holds examples); later flags override it."
-    return tyro.cli(cls, description=description + note, args=[*from_files, *rest])
+
+
+def cli(cls: type[T], description: str, args: Sequence[str] | None = None) -> T:
+    """`tyro.cli(cls)` with `--config FILE.yaml` (see the module's docstring). `args`: default sys.argv[1:]."""
+    return tyro.cli(cls, description=description + NOTE, args=_file_args(sys.argv[1:] if args is None else args, cls))
+
+
+def subcommand_cli(commands: dict[str, type[T]], description: str, args: Sequence[str] | None = None) -> T:
+    """`cli` for a command with subcommands (`PROG NAME [options]`, NAME a key of `commands`):
+    `--config FILE.yaml` holds the options of the subcommand named."""
+    args = list(sys.argv[1:] if args is None else args)
+    if args and args[0] in commands:
+        args = [args[0], *_file_args(args[1:], commands[args[0]])]
+    return tyro.extras.subcommand_cli_from_dict(commands, description=description + NOTE, args=args)

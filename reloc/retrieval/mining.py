@@ -98,8 +98,12 @@ def seen_masks(anchor: View, views: list[View], cfg: MiningConfig) -> np.ndarray
 
 def seen_shares(anchor: View, views: list[View], cfg: MiningConfig) -> np.ndarray:
     """`[len(views)]`: the share of `anchor`'s ground that each view sees."""
-    masks = seen_masks(anchor, views, cfg)
-    return masks.mean(axis=1) if masks.shape[1] else np.zeros(len(views))
+    return _shares(seen_masks(anchor, views, cfg))
+
+
+def _shares(masks: np.ndarray) -> np.ndarray:
+    """`[V]`: per view, the share of the anchor's points its row of `masks [V, M]` sees (0 when M = 0)."""
+    return masks.mean(axis=1) if masks.shape[1] else np.zeros(len(masks))
 
 
 def points_seen_by(points: np.ndarray, view: View, cfg: MiningConfig) -> np.ndarray:
@@ -115,16 +119,23 @@ def points_seen_by(points: np.ndarray, view: View, cfg: MiningConfig) -> np.ndar
     return seen
 
 
-def submap_overlaps(anchor: View, views: list[View], cfg: MiningConfig) -> dict[str, float]:
-    """Per submap, the share of `anchor`'s ground that at least one of its keyframes sees (submaps
-    seeing none left out): reloc-synth's `relevant_submaps` rule, from depth maps."""
+def relevance(anchor: View, views: list[View], cfg: MiningConfig) -> tuple[dict[str, float], np.ndarray]:
+    """`(overlap per submap, covisible [len(views)] bool)` for `anchor`: reloc-synth's
+    `relevant_submaps` and `covisible_keyframes` rules (reloc/world/overlap.py `relevance`), from
+    depth maps. Overlap: the share of `anchor`'s ground that at least one of the submap's keyframes
+    sees (submaps seeing none left out)."""
     masks = seen_masks(anchor, views, cfg)
     overlaps = {}
     for submap in dict.fromkeys(v.submap for v in views):
         union = masks[[v.submap == submap for v in views]].any(axis=0)
         if union.any():
             overlaps[submap] = float(union.mean())
-    return overlaps
+    return overlaps, covisible(anchor, views, _shares(masks), cfg)
+
+
+def submap_overlaps(anchor: View, views: list[View], cfg: MiningConfig) -> dict[str, float]:
+    """Per submap, the share of `anchor`'s ground that at least one of its keyframes sees (`relevance`)."""
+    return relevance(anchor, views, cfg)[0]
 
 
 def covisible(anchor: View, views: list[View], shares: np.ndarray, cfg: MiningConfig) -> np.ndarray:

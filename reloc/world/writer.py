@@ -33,11 +33,14 @@ def write_frame(root: Path, stem: str, image: np.ndarray, depth: np.ndarray) -> 
     return img_rel, depth_rel
 
 
-def write_submap(root: Path, intr: Intrinsics, frames: list[dict], lidar_xyz: np.ndarray, description: str) -> None:
+def write_submap(
+    root: Path, intr: Intrinsics, frames: list[dict], lidar_xyz: np.ndarray, description: str, **lidar_fields
+) -> None:
     """`transforms.json` (nerfstudio layout; `frames` carry file_path, transform_matrix = camera-to-submap
-    in OpenGL axes, gt_depth_file_path, timestamp) and the aggregated `lidar.ply` in the submap frame."""
+    in OpenGL axes, gt_depth_file_path, timestamp) and the aggregated `lidar.ply` in the submap frame
+    (with per-point `lidar_fields`, e.g. intensity)."""
     root.mkdir(parents=True, exist_ok=True)
-    write_points_ply(root / "lidar.ply", lidar_xyz)
+    write_points_ply(root / "lidar.ply", lidar_xyz, **lidar_fields)
     meta = {
         "camera_model": "PINHOLE",
         **intr.to_json(),
