@@ -27,7 +27,8 @@ class LidarConfig:
     deskew: bool = True
     """Move each point with the pose at its own time (the cloud's per-point time field)."""
     max_scan_s: float = 0.5
-    """A scan whose point times span more than this is an error: the time field's unit is wrong."""
+    """A scan whose point times reach farther than this from its stamp is an error: the time
+    field's unit is wrong."""
     fields: CloudFields = field(default_factory=CloudFields)
 
 
@@ -54,10 +55,11 @@ def to_world(
     with the camera pose at its own time `t_ns + offset` (or at `t_ns` without de-skew or time
     field) times `T_cam_lidar`; points at times without a pose are left out (`has_pose` False)."""
     if cfg.deskew and points.offset_s is not None and len(points.xyz):
-        span = float(points.offset_s.max() - points.offset_s.min())
-        if span > cfg.max_scan_s:
+        lo, hi = float(points.offset_s.min()), float(points.offset_s.max())
+        if max(hi - lo, abs(lo), abs(hi)) > cfg.max_scan_s:
             raise IngestError(
-                f"{where}: the points' times span {span:.3g} s, more than --lidar.max-scan-s {cfg.max_scan_s}; "
+                f"{where}: the points' times span [{lo:.3g}, {hi:.3g}] s from the scan's stamp, more than "
+                f"--lidar.max-scan-s {cfg.max_scan_s} s; "
                 "the time field's unit is wrong (set --lidar.fields.time-unit-s, e.g. 1e-9 for nanoseconds, "
                 "1e-6 for microseconds) or name another field (--lidar.fields.time)"
             )
