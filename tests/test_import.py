@@ -354,6 +354,7 @@ def test_rerun_of_a_finished_import_prints_its_summary(s3li, capsys):
     before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
     cli_import(s3li_argv(files, out))
     printed = capsys.readouterr().out
+    assert "holds this import already; nothing to do" in printed
     for row in ("submaps", "keyframes", "LiDAR points", "GNSS alignment residual", "non-finite points"):
         assert row in printed
     assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before

@@ -25,7 +25,7 @@ from benchmarks.bags import (
 )
 from reloc.ingest.align import umeyama
 from reloc.ingest.bag import Bag
-from reloc.ingest.calib import Undistorter, read_calibration
+from reloc.ingest.calib import Undistorter, from_camera_info, read_calibration
 from reloc.ingest.decode import CloudFields, decode_image, decode_pointcloud2
 from reloc.ingest.errors import IngestError
 from reloc.ingest.gnss import WGS84_A, WGS84_F, geodetic_to_ecef, read_pos, to_enu
@@ -264,6 +264,18 @@ def test_calibration_layouts_and_the_half_pixel(tmp_path):
         (half.width, half.height) == (172, 128)
         and half.cx == pytest.approx(intr.cx * 0.25)
         and half.fx == pytest.approx(intr.fx * 0.25)
+    )
+    # A bag's camera_info: of the raw images (K, D), or of rectified ones (P).
+    with BagWriter(tmp_path / "bag", ros=2) as bag:
+        info = bag.camera_info(T0_NS, intr)
+    info.d = np.array([-0.2, 0.05, 0.0, 0.0, 0.0])
+    info.p = (info.p.reshape(3, 4) * [[1.02], [1.02], [1.0]]).reshape(-1)
+    raw, rect = from_camera_info(info, "/cam/camera_info", False), from_camera_info(info, "/cam/camera_info", True)
+    assert (
+        raw.distorted
+        and raw.K[0, 0] == intr.fx
+        and not rect.distorted
+        and rect.K[0, 0] == pytest.approx(1.02 * intr.fx)
     )
     (tmp_path / "unknown.yaml").write_text("focal: 3\n")
     with pytest.raises(IngestError, match="not a calibration layout"):

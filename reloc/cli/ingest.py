@@ -34,10 +34,8 @@ def summary_table(summary: dict, out) -> Table:
     table = Table(title=f"reloc-import {summary['source']}: {summary['recording']} → {out}")
     table.add_column("what")
     table.add_column("value", justify="right")
-    table.add_row(
-        "submaps",
-        f"{summary['submaps']}" + (f" ({summary['resumed_submaps']} resumed)" * bool(summary["resumed_submaps"])),
-    )
+    resumed = summary["resumed_submaps"]
+    table.add_row("submaps", f"{summary['submaps']}" + (f" ({resumed} kept from before)" if resumed else ""))
     table.add_row("keyframes", f"{summary['keyframes']:,}")
     table.add_row("LiDAR points (scans)", f"{summary['lidar_points']:,} ({summary['lidar_scans']:,})")
     if summary["queries"] is not None:
@@ -68,6 +66,8 @@ def main() -> None:
     except IngestError as err:
         console.print(f"[red]reloc-import: {err}", highlight=False)
         sys.exit(1)
+    if summary["already_imported"]:
+        console.print(f"{cfg.out} holds this import already; nothing to do")
     console.print(summary_table(summary, cfg.out))
     for note in summary["notes"]:
         console.print(f"[yellow]note: {note}", highlight=False)

@@ -146,8 +146,13 @@ def read_calibration(path: Path, camera: str = "cam0") -> Calibration:
         raise IngestError(f"{path}: incomplete calibration ({type(err).__name__}: {err})") from None
 
 
-def from_camera_info(msg, topic: str) -> Calibration:
-    """The calibration a `sensor_msgs/CameraInfo` message carries (its K and D)."""
+def from_camera_info(msg, topic: str, rectified: bool) -> Calibration:
+    """The calibration a `sensor_msgs/CameraInfo` message carries: of the raw images (K and D), or
+    with `rectified`, of the rectified ones (`image_rect` topics: the projection matrix P's left
+    3x3, no distortion), as ROS's image_geometry reads it."""
+    if rectified:
+        P = np.asarray(msg.p if hasattr(msg, "p") else msg.P, np.float64).reshape(3, 4)
+        return Calibration(P[:, :3].copy(), (0.0,) * 4, "none", int(msg.width), int(msg.height), f"{topic} (P)")
     K = np.asarray(msg.k if hasattr(msg, "k") else msg.K, np.float64).reshape(3, 3)
     coeffs = [float(c) for c in (msg.d if hasattr(msg, "d") else msg.D)]
     model = msg.distortion_model or "plumb_bob"

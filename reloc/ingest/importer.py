@@ -419,15 +419,16 @@ def import_map(
     on_keyframe: Callable[[str, int], None] = lambda submap, keyframes: None,
 ) -> dict:
     """Import `source` (a `Source` that is also an `ImportConfig`: the `reloc-import` commands'
-    configs) into `source.out`, or resume an interrupted import there. Returns the summary (also
-    `out/import.json`, with `seconds` and `validated` added). `on_keyframe(submap, n)` is called
-    after each keyframe is written."""
+    configs) into `source.out`, or resume an interrupted import there (a finished one is left as it
+    is). Returns the summary: `out/import.json`, with `already_imported`, `resumed_submaps`,
+    `validated` and `seconds` added. `on_keyframe(submap, n)` is called after each keyframe is
+    written."""
     cfg: ImportConfig = source  # type: ignore[assignment]
     start = time.perf_counter()
     writer = MapWriter(cfg.out, fingerprint(source, cfg))
     if writer.done:
         summary = {k: v for k, v in writer.state.items() if k != "fingerprint"}
-        return {**summary, "resumed_submaps": summary["submaps"], "seconds": time.perf_counter() - start}
+        return {**summary, "already_imported": True, "resumed_submaps": 0, "seconds": time.perf_counter() - start}
     resumed = len(writer.state["submaps"])
     # Counts of the recording's streams, kept across a resume; those of opening it (the pose
     # topic) are counted anew by every run.
@@ -500,7 +501,8 @@ def import_map(
     if cfg.validate:
         validate_map(cfg.out, console)
         validated = True
-    return {**record, "resumed_submaps": resumed, "validated": validated, "seconds": time.perf_counter() - start}
+    seconds = time.perf_counter() - start
+    return {**record, "already_imported": False, "resumed_submaps": resumed, "validated": validated, "seconds": seconds}
 
 
 def _notes(submaps: list[dict]) -> list[str]:

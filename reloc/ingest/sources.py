@@ -19,7 +19,7 @@ identity: the pose source tracks the camera itself), and with GNSS aligned to lo
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from functools import partial
 from pathlib import Path
 from typing import ClassVar, Literal
@@ -51,6 +51,19 @@ from reloc.ingest.trajectory import Trajectory, read_tum
 Transform = tuple[float, ...]
 
 
+@dataclass(kw_only=True)
+class GnssOptions:
+    """How a GNSS track places the poses (the `s3li` and `rosbag` sources)."""
+
+    gnss_max_quality: int = 2
+    """Keep GNSS fixes of RTKLIB quality Q at most this (1 fix, 2 float, 5 single)."""
+    enu_origin: tuple[float, float, float] | None = None
+    """ENU origin: latitude, longitude (degrees), height (m); default: the first kept fix."""
+    leap_seconds: int = GPS_UTC_LEAP_S
+    """GPS time minus UTC, for .pos files in GPS time."""
+    align: AlignConfig = field(default_factory=AlignConfig)
+
+
 @dataclass(frozen=True)
 class BagSettings:
     """How to read one bag: what the `rosbag` and `s3li` commands resolve their options to."""
@@ -61,18 +74,18 @@ class BagSettings:
     calib: Path | None
     camera: str
     camera_info_topic: str | None
+    rectified: bool | None
     image_scale: float
     undistort_alpha: float
     T_cam_lidar: np.ndarray
     T_body_cam: np.ndarray
     tf_frames: tuple[str, str] | None
     gnss: Path | None
-    gnss_max_quality: int
-    leap_seconds: int
-    align: AlignConfig
+    geo: GnssOptions
     image_time_offset_s: float
     lidar_time_offset_s: float
     max_pose_gap_s: float
+    bag_time: bool
     fields: CloudFields
 
 
@@ -92,8 +105,9 @@ def _calibration(bag: Bag, s: BagSettings) -> Calibration:
             f"(--camera-info-topic); its topics are:\n{bag.topics_text()}"
         )
     bag.require(topic, ("sensor_msgs/msg/CameraInfo",), "--camera-info-topic")
+    rectified = s.rectified if s.rectified is not None else "rect" in s.image_topic.rsplit("/", 1)[-1]
     for _, msgtype, _, raw in bag.messages([topic]):
-        return from_camera_info(bag.deserialize(raw, msgtype), f"{bag.path} {topic}")
+        return from_camera_info(bag.deserialize(raw, msgtype), f"{bag.path} {topic}", rectified)
     raise IngestError(f"{bag.path}: topic {topic} holds no message; pass --calib")
 
 
@@ -107,6 +121,7 @@ def _topic_poses(bag: Bag, topic: str, s: BagSettings, dropped: Dropped) -> Traj
             dropped.corrupt(topic, f"bag time {t}: {err}")
             continue
         for stamp, T, parent, child in found:
+            stamp = t if s.bag_time else stamp
             pairs[(parent, child)] = pairs.get((parent, child), 0) + 1
             if s.tf_frames is None or (parent, child) == tuple(s.tf_frames):
                 stamps.append(stamp)
@@ -142,17 +157,17 @@ def place(
     GNSS fixes in ENU at `origin` (default: the first good fix), if any, then times `T_body_cam`."""
     geo = residuals = None
     if gnss is not None:
-        track = read_pos(gnss, s.leap_seconds)
-        good = track.select(track.q <= s.gnss_max_quality)
-        dropped.add(str(gnss), f"fixes of quality > {s.gnss_max_quality}", len(track) - len(good))
+        track = read_pos(gnss, s.geo.leap_seconds)
+        good = track.select(track.q <= s.geo.gnss_max_quality)
+        dropped.add(str(gnss), f"fixes of quality > {s.geo.gnss_max_quality}", len(track) - len(good))
         if not len(good):
             raise IngestError(
-                f"{gnss}: no fix of quality <= {s.gnss_max_quality} ({track.quality_counts()}); raise "
+                f"{gnss}: no fix of quality <= {s.geo.gnss_max_quality} ({track.quality_counts()}); raise "
                 "--gnss-max-quality (RTKLIB Q: 1 fix, 2 float, 5 single)"
             )
         if origin is None:
             origin = (float(good.lat[0]), float(good.lon[0]), float(good.h[0]))
-        poses, residuals = align_to_gnss(poses, good.t_ns, to_enu(good, origin), good, s.align)
+        poses, residuals = align_to_gnss(poses, good.t_ns, to_enu(good, origin), good, s.geo.align)
         geo = {"origin": list(origin), "datum": "WGS84", "gnss": str(gnss)}
     return poses.then(s.T_body_cam, f"{poses.name} (camera)"), geo, residuals
 
@@ -179,7 +194,7 @@ def open_bag(path: Path, s: BagSettings, pose_text: str, gnss: Path | None, orig
         for topic, msgtype, t_bag, raw in bag.messages([s.image_topic, s.lidar_topic], position):
             try:
                 msg = bag.deserialize(raw, msgtype)
-                t = stamp_ns(msg)
+                t = t_bag if s.bag_time else stamp_ns(msg)
             except ValueError as err:
                 dropped.corrupt(topic, f"bag time {t_bag}: {err}")
                 continue
@@ -214,7 +229,7 @@ def open_bag(path: Path, s: BagSettings, pose_text: str, gnss: Path | None, orig
 
 
 @dataclass(kw_only=True)
-class RosbagImport(ImportConfig):
+class RosbagImport(ImportConfig, GnssOptions):
     """`reloc-import rosbag`: any ROS 1 (.bag) or ROS 2 (folder) bag."""
 
     kind: ClassVar[str] = "rosbag"
@@ -233,6 +248,9 @@ class RosbagImport(ImportConfig):
     """Which camera of a Kalibr camchain."""
     camera_info_topic: str | None = None
     """The camera_info topic (default: beside the image topic)."""
+    rectified: bool | None = None
+    """Whether the images are rectified, so camera_info's P (not K and D) describes them; None:
+    when the image topic's name says so (image_rect)."""
     image_scale: float = 1.0
     """Resize the (undistorted) images by this factor."""
     undistort_alpha: float = 0.0
@@ -245,19 +263,15 @@ class RosbagImport(ImportConfig):
     """For a tf topic: the PARENT CHILD frames whose transform is the pose."""
     gnss: Path | None = None
     """An RTKLIB .pos track: the poses are aligned to it and the map placed in local ENU."""
-    gnss_max_quality: int = 2
-    """Keep GNSS fixes of RTKLIB quality Q at most this (1 fix, 2 float, 5 single)."""
-    enu_origin: tuple[float, float, float] | None = None
-    """ENU origin: latitude, longitude (degrees), height (m); default: the first kept fix."""
-    leap_seconds: int = GPS_UTC_LEAP_S
-    """GPS time minus UTC, for .pos files in GPS time."""
-    align: AlignConfig = field(default_factory=AlignConfig)
     image_time_offset_s: float = 0.0
     """Added to the image stamps (a camera clock offset)."""
     lidar_time_offset_s: float = 0.0
     """Added to the scan stamps (a LiDAR clock offset)."""
     max_pose_gap_s: float = 1.0
     """No pose is interpolated across a gap in the pose source longer than this."""
+    bag_time: bool = False
+    """Stamp every message with its bag (receive) time instead of its header stamp (for drivers
+    that leave the header unstamped)."""
     queries_from: str | None = None
     """Queries from START:END (seconds from the bag's start; left out of the map) or a second bag."""
     queries_pose_source: str | None = None
@@ -273,18 +287,18 @@ class RosbagImport(ImportConfig):
             self.calib,
             self.camera,
             self.camera_info_topic,
+            self.rectified,
             self.image_scale,
             self.undistort_alpha,
             parse_transform(self.T_cam_lidar, "--T-cam-lidar"),
             parse_transform(self.T_body_cam, "--T-body-cam"),
             self.tf_frames,
             self.gnss,
-            self.gnss_max_quality,
-            self.leap_seconds,
-            self.align,
+            GnssOptions(**{f.name: getattr(self, f.name) for f in fields(GnssOptions)}),
             self.image_time_offset_s,
             self.lidar_time_offset_s,
             self.max_pose_gap_s,
+            self.bag_time,
             self.lidar.fields,
         )
 
@@ -338,7 +352,7 @@ S3LI_VARIANTS: dict[str, dict] = {
 
 
 @dataclass(kw_only=True)
-class S3LIImport(ImportConfig):
+class S3LIImport(ImportConfig, GnssOptions):
     """`reloc-import s3li`: a DLR S3LI sequence (Etna or Vulcano)."""
 
     kind: ClassVar[str] = "s3li"
@@ -361,10 +375,6 @@ class S3LIImport(ImportConfig):
     """Default: the variant's (the toolkit's calibration)."""
     T_body_cam: Transform = ()
     """The camera in the trajectory's frame (identity: the trajectory is the left camera's)."""
-    gnss_max_quality: int = 2
-    enu_origin: tuple[float, float, float] | None = None
-    leap_seconds: int = GPS_UTC_LEAP_S
-    align: AlignConfig = field(default_factory=AlignConfig)
     queries_from: str | None = None
     """Queries from START:END (seconds from the bag's start) or another sequence's bag."""
     queries_trajectory: Path | None = None
@@ -375,8 +385,9 @@ class S3LIImport(ImportConfig):
     def rosbag(self) -> RosbagImport:
         """The same import as a `rosbag` one: the variant's topics and calibration filled in."""
         v = S3LI_VARIANTS[self.variant]
+        shared = {f.name: getattr(self, f.name) for f in (*fields(ImportConfig), *fields(GnssOptions))}
         return RosbagImport(
-            out=self.out,
+            **shared,
             bag=self.bag,
             image_topic=self.image_topic or v["image_topic"],
             lidar_topic=self.lidar_topic or v["lidar_topic"],
@@ -387,21 +398,10 @@ class S3LIImport(ImportConfig):
             T_cam_lidar=v["T_cam_lidar"] if self.T_cam_lidar is None else self.T_cam_lidar,
             T_body_cam=self.T_body_cam,
             gnss=self.gt,
-            gnss_max_quality=self.gnss_max_quality,
-            enu_origin=self.enu_origin,
-            leap_seconds=self.leap_seconds,
-            align=self.align,
             lidar_time_offset_s=v["lidar_time_offset_s"],
             queries_from=self.queries_from,
             queries_pose_source=None if self.queries_trajectory is None else f"tum:{self.queries_trajectory}",
             queries_gnss=self.queries_gt,
-            keyframes=self.keyframes,
-            submaps=self.submaps,
-            lidar=self.lidar,
-            queries=self.queries,
-            max_corrupt=self.max_corrupt,
-            reorder_window_s=self.reorder_window_s,
-            validate=self.validate,
         )
 
     def inputs(self) -> list[Path]:
