@@ -84,11 +84,10 @@ class CovisibilityTrigger(DistanceTrigger):
         self.checked: tuple[np.ndarray, np.ndarray | None] | None = None  # those of the image just checked
 
     def _features(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """`(pixels [N, 2], descriptors)` of ORB features in the image's lower half."""
-        grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-        mask = np.zeros(grey.shape, np.uint8)
-        mask[grey.shape[0] // 2 :] = 255
-        kps, desc = self.orb.detectAndCompute(grey, mask)
+        """`(pixels [N, 2], descriptors)` of ORB features in the image's lower half (cut out rather
+        than masked: half the pyramid to build; pixels relative to the half's corner)."""
+        lower = image[image.shape[0] // 2 :]
+        kps, desc = self.orb.detectAndCompute(cv2.cvtColor(lower, cv2.COLOR_RGB2GRAY), None)
         return np.array([k.pt for k in kps], np.float64).reshape(-1, 2), desc
 
     def check(self, c2w_cv: np.ndarray, image: np.ndarray | None) -> bool:
