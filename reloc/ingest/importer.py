@@ -159,6 +159,24 @@ def _never_meet(rec: Recording, stream: str, stats: StreamStats) -> IngestError:
     )
 
 
+def _scan_in_world(ev: Event, rec: Recording, lidar: LidarConfig, dropped: Dropped):
+    """`(world points [M, 3], intensities [M] or None)` of a scan event, filtered and de-skewed, or
+    None for a corrupt message; what is left out is counted."""
+    points = _load(ev, rec.lidar_stream, dropped)
+    if points is None:
+        return None
+    keep = usable(points, lidar, rec.lidar_stream, dropped)
+    kept = dataclasses.replace(
+        points,
+        xyz=points.xyz[keep],
+        intensity=None if points.intensity is None else points.intensity[keep],
+        offset_s=None if points.offset_s is None else points.offset_s[keep],
+    )
+    world, has_pose = to_world(kept, ev.t_ns, rec.poses, rec.T_cam_lidar, lidar, ev.where)
+    dropped.add(rec.lidar_stream, "points without a pose at their time", int((~has_pose).sum()))
+    return world, None if kept.intensity is None else kept.intensity[has_pose]
+
+
 def _lidar_in_view(builder: SubmapBuilder, sample: int = 20000) -> float:
     """The share of the submap's cloud that projects into at least one of its keyframes (a wrong
     --T-cam-lidar shows as a small share)."""
@@ -238,21 +256,9 @@ def map_recording(
             if current is None:
                 dropped.add(rec.lidar_stream, "scans before the first keyframe")
                 continue
-            points = _load(ev, rec.lidar_stream, dropped)
-            if points is None:
-                continue
-            keep = usable(points, cfg.lidar, rec.lidar_stream, dropped)
-            kept = dataclasses.replace(
-                points,
-                xyz=points.xyz[keep],
-                intensity=None if points.intensity is None else points.intensity[keep],
-                offset_s=None if points.offset_s is None else points.offset_s[keep],
-            )
-            world, has_pose = to_world(kept, ev.t_ns, rec.poses, rec.T_cam_lidar, cfg.lidar, ev.where)
-            dropped.add(rec.lidar_stream, "points without a pose at their time", int((~has_pose).sum()))
-            if has_pose.any():
-                scans.posed += 1
-            current.add_scan(world, None if kept.intensity is None else kept.intensity[has_pose])
+            scan = _scan_in_world(ev, rec, cfg.lidar, dropped)
+            if scan is not None:
+                current.add_scan(*scan)
     if current is None and not writer.state["submaps"]:
         if images.count == 0:
             raise IngestError(f"{rec.name}: no image on {rec.image_stream}")
@@ -363,14 +369,9 @@ def query_recording(
             last_query = c2w[:3, 3]
             pending.append((ev.t_ns, c2w, image))
         else:
-            points = _load(ev, rec.lidar_stream, dropped)
-            if points is None:
-                continue
-            keep = usable(points, cfg.lidar, rec.lidar_stream, dropped)
-            kept = dataclasses.replace(
-                points, xyz=points.xyz[keep], offset_s=None if points.offset_s is None else points.offset_s[keep]
-            )
-            recent.append((ev.t_ns, to_world(kept, ev.t_ns, rec.poses, rec.T_cam_lidar, cfg.lidar, ev.where)[0]))
+            scan = _scan_in_world(ev, rec, cfg.lidar, dropped)
+            if scan is not None:
+                recent.append((ev.t_ns, scan[0]))
         while pending and pending[0][0] + window < ev.t_ns:
             emit(*pending.popleft())
         oldest = pending[0][0] if pending else ev.t_ns
