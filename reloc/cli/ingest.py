@@ -46,7 +46,7 @@ def summary_table(summary: dict, out) -> Table:
     if a is not None:
         table.add_row(
             "GNSS alignment residual",
-            f"rms {a['rms_m']:.3f} m, median {a['median_m']:.3f} m, max {a['max_m']:.3f} m ({a['fixes']} fixes)",
+            f"rms {a['rms_m']:.3g} m, median {a['median_m']:.3g} m, max {a['max_m']:.3g} m ({a['fixes']} fixes)",
         )
     for stream, reasons in summary["dropped"].items():
         for reason, n in reasons.items():
