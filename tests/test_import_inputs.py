@@ -27,12 +27,12 @@ from reloc.ingest.align import umeyama
 from reloc.ingest.bag import Bag
 from reloc.ingest.calib import Undistorter, from_camera_info, read_calibration
 from reloc.ingest.decode import CloudFields, decode_image, decode_pointcloud2
-from reloc.ingest.errors import IngestError
+from reloc.ingest.errors import Dropped, IngestError
 from reloc.ingest.gnss import WGS84_A, WGS84_F, geodetic_to_ecef, read_pos, to_enu
-from reloc.ingest.importer import import_map
+from reloc.ingest.importer import TimeOrder, import_map
 from reloc.ingest.keyframes import CovisibilityTrigger, KeyframeConfig, median_displacement
 from reloc.ingest.lidar import VoxelCloud
-from reloc.ingest.recording import TimeSpan, parse_span, parse_transform, queries_from
+from reloc.ingest.recording import Scan, TimeSpan, parse_span, parse_transform, queries_from
 from reloc.ingest.sources import RosbagImport
 from reloc.ingest.trajectory import Trajectory, read_tum
 from reloc.world.lidar import voxel_downsample
@@ -159,6 +159,17 @@ def test_voxel_cloud_in_batches_is_the_one_pass_voxel_mean():
     keep_all.add(pts[:500], None)
     keep_all.add(pts[500:700], None)
     assert np.array_equal(keep_all.points()[0], pts[:700]) and keep_all.points()[1] is None
+
+
+def test_events_come_in_stamp_order_within_the_reorder_window():
+    """Messages read out of stamp order by up to the window come out sorted; one stamped further
+    back than the window behind those already released is dropped and counted."""
+    stamps = [0, 300, 100, 200, 900, 600, 1500, 50, 1600, 2600]  # ms, in recording order
+    events = [Scan(t * 10**6, (t * 10**6, 1, i), "", lambda: None) for i, t in enumerate(stamps)]
+    dropped = Dropped()
+    out = [e.t_ns // 10**6 for e in TimeOrder(events, 500 * 10**6, dropped, lambda e: "/scan")]
+    assert out == [0, 100, 200, 300, 600, 900, 1500, 1600, 2600]
+    assert dropped.to_json() == {"/scan": {"stamped > 0.5 s before messages read earlier": 1}}
 
 
 def test_transforms_and_query_spans_from_the_command_line():
@@ -321,10 +332,14 @@ def small_bag(
     pose_shift_s: float = 0.0,
     info_size: tuple[int, int] = (64, 48),
     time_unit: float = 1e-9,
+    garbage_scans: tuple[int, ...] = (),
+    tf: bool = False,
 ) -> Path:
     """A 3 s drive at 10 Hz: 64x48 images of a moving texture, camera_info, scans of a plane
     (x, y, z, intensity, point_time_offset in `time_unit` s), odometry of the camera (stamped
-    `pose_shift_s` late); the images at `corrupt` with half their bytes."""
+    `pose_shift_s` late), and with `tf` the same poses on /tf (odom -> camera) beside another
+    transform (odom -> wheel); the images at `corrupt` with half their bytes, the scans at
+    `garbage_scans` 7 bytes that deserialise as nothing."""
     texture = cv2.cvtColor(skimage.data.moon(), cv2.COLOR_GRAY2RGB)
     intr = Intrinsics(50.0, 50.0, 32.0, 24.0, *info_size)
     rng = np.random.default_rng(5)
@@ -344,8 +359,28 @@ def small_bag(
             bag.write(
                 "/lidar/points", bag.cloud(t, ScanTruth(xyz, np.full(300, 100, np.uint32), offsets, world)), t + 1
             )
+            if i in garbage_scans:
+                bag.raw("/lidar/points", "sensor_msgs/msg/PointCloud2", b"garbage", t + 3)
             bag.write("/odom", bag.odometry(t + round(pose_shift_s * 1e9), c2w), t + 2)
+            if tf:
+                stamped = [transform(bag, t, c2w, "odom", "camera"), transform(bag, t, np.eye(4), "odom", "wheel")]
+                bag.write("/tf", bag.make("tf2_msgs/msg/TFMessage", transforms=stamped), t + 4)
     return path
+
+
+def transform(bag: BagWriter, t_ns: int, T: np.ndarray, parent: str, child: str):
+    """A geometry_msgs/TransformStamped of `T` (parent <- child)."""
+    q = Rotation.from_matrix(T[:3, :3]).as_quat()
+    return bag.make(
+        "geometry_msgs/msg/TransformStamped",
+        header=bag.header(t_ns, parent),
+        child_frame_id=child,
+        transform=bag.make(
+            "geometry_msgs/msg/Transform",
+            translation=bag.make("geometry_msgs/msg/Vector3", x=T[0, 3], y=T[1, 3], z=T[2, 3]),
+            rotation=bag.make("geometry_msgs/msg/Quaternion", x=q[0], y=q[1], z=q[2], w=q[3]),
+        ),
+    )
 
 
 def rosbag(bag: Path, out: Path, **kw) -> RosbagImport:
@@ -386,9 +421,9 @@ def test_unknown_image_encoding(tmp_path):
 
 
 def test_corrupt_messages_are_skipped_and_counted_then_fatal(tmp_path):
-    bag = small_bag(tmp_path / "bag", corrupt=(4, 9))
+    bag = small_bag(tmp_path / "bag", corrupt=(4, 9), garbage_scans=(12,))
     summary = import_map(rosbag(bag, tmp_path / "map"))
-    assert summary["dropped"]["/cam/image_raw"]["corrupt"] == 2
+    assert summary["dropped"]["/cam/image_raw"]["corrupt"] == 2 and summary["dropped"]["/lidar/points"]["corrupt"] == 1
     with pytest.raises(
         IngestError,
         match=r"/cam/image_raw: 2 corrupt messages, more than --max-corrupt 1 \(the last: .* bytes cannot hold a 64x48",
@@ -470,3 +505,17 @@ def test_cli_prints_the_error_and_exits_1(tmp_path, capsys, monkeypatch):
     assert exit_.value.code == 1
     out = capsys.readouterr().out
     assert "reloc-import:" in out and "has no topic '/nope'" in out and "/cam/image_raw" in out
+
+
+def test_tf_pose_source_picks_its_frames(tmp_path):
+    """Poses from /tf: refused while it holds several transforms, with their frames listed; with
+    --tf-frames, the map the odometry gives."""
+    bag = small_bag(tmp_path / "bag", tf=True)
+    with pytest.raises(
+        IngestError, match=r"several frames \(odom -> camera \(30\), odom -> wheel \(30\)\); pick one with --tf-frames"
+    ):
+        import_map(rosbag(bag, tmp_path / "map", pose_source="topic:/tf"))
+    via_tf = import_map(rosbag(bag, tmp_path / "tf", pose_source="topic:/tf", tf_frames=("odom", "camera")))
+    via_odom = import_map(rosbag(bag, tmp_path / "odom"))
+    files = lambda root: {p.relative_to(root): p.read_bytes() for p in root.rglob("*") if p.suffix in (".ply", ".png")}
+    assert via_tf["keyframes"] == via_odom["keyframes"] and files(tmp_path / "tf") == files(tmp_path / "odom")
