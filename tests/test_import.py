@@ -349,7 +349,8 @@ def test_s3li_sequence_round_trip(recording, s3li):
     assert max(t for t, _ in errors) < 1e-4 and max(r for _, r in errors) < 1e-3
 
 
-def test_rerun_of_a_finished_import_prints_its_summary(s3li, capsys):
+def test_rerun_of_a_finished_import_prints_its_summary(s3li, capsys, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "300")  # no line wrapped
     files, out = s3li
     before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
     cli_import(s3li_argv(files, out))

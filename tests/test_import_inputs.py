@@ -497,6 +497,7 @@ def test_an_output_folder_of_other_content_or_settings_is_refused(tmp_path):
 def test_cli_prints_the_error_and_exits_1(tmp_path, capsys, monkeypatch):
     from reloc.cli import ingest
 
+    monkeypatch.setenv("COLUMNS", "300")  # no line wrapped
     bag = small_bag(tmp_path / "bag")
     argv = ["reloc-import", "rosbag", "--bag", str(bag), "--image-topic", "/nope", "--lidar-topic", "/lidar/points"]
     monkeypatch.setattr("sys.argv", [*argv, "--pose-source", "topic:/odom", "--out", str(tmp_path / "map")])
@@ -504,7 +505,8 @@ def test_cli_prints_the_error_and_exits_1(tmp_path, capsys, monkeypatch):
         ingest.main()
     assert exit_.value.code == 1
     out = capsys.readouterr().out
-    assert "reloc-import:" in out and "has no topic '/nope'" in out and "/cam/image_raw" in out
+    assert "reloc-import:" in out and "has no topic '/nope'" in out
+    assert "/cam/image_raw  [sensor_msgs/msg/Image, 30 messages]" in out  # printed as it is, not as markup
 
 
 def test_tf_pose_source_picks_its_frames(tmp_path):

@@ -21,6 +21,7 @@ from __future__ import annotations
 import sys
 
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from reloc.cli import config_file
@@ -31,7 +32,7 @@ from reloc.ingest.sources import SOURCES
 
 def summary_table(summary: dict, out) -> Table:
     """Submaps, keyframes, LiDAR, queries, the GNSS alignment, and what was left out."""
-    table = Table(title=f"reloc-import {summary['source']}: {summary['recording']} → {out}")
+    table = Table(title=escape(f"reloc-import {summary['source']}: {summary['recording']} → {out}"))
     table.add_column("what")
     table.add_column("value", justify="right")
     resumed = summary["resumed_submaps"]
@@ -50,7 +51,7 @@ def summary_table(summary: dict, out) -> Table:
         )
     for stream, reasons in summary["dropped"].items():
         for reason, n in reasons.items():
-            table.add_row(f"dropped: {stream}: {reason}", f"{n:,}")
+            table.add_row(escape(f"dropped: {stream}: {reason}"), f"{n:,}")
     table.add_row("time", f"{summary['seconds']:.1f} s")
     return table
 
@@ -61,16 +62,20 @@ def main() -> None:
     try:
         summary = import_map(cfg, console)
     except KeyboardInterrupt:
-        console.print(f"[yellow]reloc-import: interrupted; finished submaps are kept in {cfg.out}: rerun to resume")
+        console.print(
+            f"reloc-import: interrupted; finished submaps are kept in {cfg.out}: rerun to resume",
+            style="yellow",
+            markup=False,
+        )
         sys.exit(130)
     except IngestError as err:
-        console.print(f"[red]reloc-import: {err}", highlight=False)
+        console.print(f"reloc-import: {err}", style="red", markup=False, highlight=False)
         sys.exit(1)
     if summary["already_imported"]:
-        console.print(f"{cfg.out} holds this import already; nothing to do")
+        console.print(f"{cfg.out} holds this import already; nothing to do", markup=False)
     console.print(summary_table(summary, cfg.out))
     for note in summary["notes"]:
-        console.print(f"[yellow]note: {note}", highlight=False)
+        console.print(f"note: {note}", style="yellow", markup=False, highlight=False)
 
 
 if __name__ == "__main__":
