@@ -244,10 +244,11 @@ def pose_errors(c2w_cv: np.ndarray, shot: Shot) -> tuple[float, float]:
 
 
 def check_map(out: Path, rec: WorldRecording, submap_length: float) -> list[list[float]]:
-    """Assert the imported map at `out` is the world: every keyframe (each world keyframe once) at
-    its true pose, each submap cut where the camera has driven `submap_length` since its first
-    keyframe, its LiDAR the points its scans saw (each within 1 cm of one, and the other way
-    round). Returns the submaps' keyframe times."""
+    """Assert the imported map at `out` is the world: each keyframe a world keyframe (once) at its
+    true pose, each submap cut where the camera has driven `submap_length` since its first
+    keyframe, its LiDAR the points of the scans from its first keyframe to the next submap's (the
+    last: to the next world keyframe, which began a submap too short to keep, or the revisits),
+    each within 1 cm of one, and the other way round. Returns the submaps' keyframe times."""
     entries = load_map(out)
     submaps = [load_submap(e.path) for e in entries]
     times = [[kf.timestamp for kf in s.keyframes] for s in submaps]
@@ -267,13 +268,12 @@ def check_map(out: Path, rec: WorldRecording, submap_length: float) -> list[list
     for prev, cur in zip(times, times[1:], strict=False):
         first, last, nxt = (arc_at[shot_at(rec.keyframes, t).t_ns] for t in (prev[0], prev[-1], cur[0]))
         assert last - first < submap_length <= nxt - first
-    # LiDAR: the scans from a submap's first keyframe to the next submap's.
-    bounds = [shot_at(rec.keyframes, ts[0]).t_ns for ts in times] + [shot_at(rec.keyframes, times[-1][-1]).t_ns + 1]
+    last = shot_at(rec.keyframes, times[-1][-1]).t_ns
+    end = min([s.t_ns for s in rec.keyframes if s.t_ns > last] + [T0_NS + round(float(QUERIES_FROM[:-1]) * 1e9)])
+    bounds = [shot_at(rec.keyframes, ts[0]).t_ns for ts in times] + [end]
     for i, e in enumerate(entries):
         got = read_lidar(e.path / "lidar.ply").astype(np.float64) @ e.T_world_submap[:3, :3].T + e.T_world_submap[:3, 3]
-        want = np.concatenate(
-            [s.world for t, s in rec.scans if bounds[i] <= t < bounds[i + 1] + SCAN_DELAY_NS * (i + 1 == len(entries))]
-        )
+        want = np.concatenate([s.world for t, s in rec.scans if bounds[i] <= t < bounds[i + 1]])
         assert cKDTree(want).query(got)[0].max() < 0.01, e.name
         assert cKDTree(got).query(want)[0].max() < 0.01, e.name
     return times

@@ -4,8 +4,10 @@ A submap is built in `OUT/.partial/<name>/` (keyframe PNGs as they are selected,
 cloud and transforms.json) and moved into place in one rename once finished; after every finished
 submap `OUT/import_state.json` records what is done and where in the recording the next submap
 starts. An interrupted import (Ctrl-C, a crash, a killed job) keeps its finished submaps and
-resumes at the first unfinished one; the files end identical to an uninterrupted import's.
-`import.json` replaces the state file when the import is complete.
+resumes at the first unfinished one; the files end identical to an uninterrupted import's (as long
+as no message near the resume point came later than `--reorder-window-s`: such a message is
+counted as dropped by the run that reads it, and a resumed run does not read it). `import.json`
+replaces the state file when the import is complete.
 """
 
 from __future__ import annotations
