@@ -97,8 +97,8 @@ def test_install_puts_the_wheelhouse_on_the_path_without_an_index(tmp_path):
 
 
 def test_a_second_wheelhouse_adds_its_packages_to_the_site(tmp_path):
-    """Jobs whose inputs are size-limited bring the packages in parts: each part installs once, and
-    what an earlier part installed stays importable."""
+    """Packages split over wheelhouses: each wheelhouse installs once, and
+    what an earlier one installed stays importable."""
     work = tmp_path / "work"
     first, second = _wheelhouse(tmp_path), _wheelhouse(tmp_path, "otherpkg", 7)
     assert _bash(". benchmarks/gpu/install.sh", WHEELHOUSE=str(first), WORK=str(work)).returncode == 0

@@ -6,7 +6,7 @@
 # extension into $WORK/ext on first use), unpacks the bundle $WHEELHOUSE/bundles/$SUBMAP as the
 # one-submap world $WORK/world, and exports PYTHONPATH. Sourcing it again skips what is done; another
 # wheelhouse (other requirements, e.g. one made with wheelhouse.sh's ONLY) adds its packages to the
-# same site, so jobs with a size limit on their inputs can bring the packages in parts.
+# same site, so the packages can be split over several wheelhouses.
 # SKIP_INSTALL=1 uses the current Python environment as it is (no pip, no prebuilt .so) and only
 # unpacks the bundle: a dry run on a machine with the project's environment.
 # See benchmarks/gpu/README.md.

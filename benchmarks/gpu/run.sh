@@ -24,7 +24,7 @@
 #   revisits       reloc-train of $METHODS (default "regsplatfacto-photo regsplatfacto") on the submaps
 #                  $SUBMAPS of $WORK/map with the paper's profile, $STEPS steps, $K (default 2) runs on the
 #                  GPU at once, each with its paper-sized 6DGS module; then reloc-recon (Table I) and
-#                  reloc-eval with oracle retrieval and $EVAL_METHODS. A job cut short (TIME_LIMIT_S)
+#                  reloc-eval with oracle retrieval and $EVAL_METHODS. A step cut short (TIME_LIMIT_S)
 #                  stops the training as Ctrl-C does; the step run again resumes it, then evaluates
 #                  (the evaluation resumes too). $TRAIN_ARGS and $EVAL_ARGS add options
 # Settings: WHEELHOUSE, OUT (default outputs/gpu), SUBMAP (default submap_010), STEPS, SET, MODULES,
@@ -101,8 +101,8 @@ while [ $# -gt 0 ]; do
     revisits) [ -n "${SUBMAPS:-}" ] || { echo "revisits needs SUBMAPS (bundles under $WH/bundles)" >&2; exit 2; }
               # shellcheck disable=SC2086
               unpack_map "$WH" $SUBMAPS || exit 1
-              # reloc-train resumes what an earlier job left (a run from its latest checkpoint), so a
-              # job limit only splits the work: SIGINT stops it as Ctrl-C does, losing no checkpoint.
+              # reloc-train resumes what an earlier call left (a run from its latest checkpoint), so a
+              # time limit only splits the work: SIGINT stops it as Ctrl-C does, losing no checkpoint.
               # shellcheck disable=SC2086
               INT=1 step revisits_train "$PY" -m reloc.cli.train --map "$WORK/map" --submaps $SUBMAPS \
                 --methods ${METHODS:-regsplatfacto-photo regsplatfacto} --profile paper --steps "${STEPS:-20000}" \
