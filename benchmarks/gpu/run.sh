@@ -115,12 +115,14 @@ while [ $# -gt 0 ]; do
               configs=$("$PY" -c 'import sys; from pathlib import Path; from reloc.train.runs import finished_runs
 print(*finished_runs(Path(sys.argv[1])).values())' "$WORK/revisits") || exit 1
               # shellcheck disable=SC2086
-              [ -f "$WORK/revisits_recon.json" ] || step revisits_recon "$PY" -m reloc.cli.recon --checkpoints $configs \
-                --out "$WORK/revisits_recon.json" || { shift; continue; }
-              cp "$WORK/revisits_recon.json" "$OUT/"
+              # Kept per set of runs, so other METHODS, SUBMAPS or STEPS get their own Table I.
+              recon=$WORK/revisits_recon_$(echo "$configs" | sha1sum | cut -c1-12).json
+              [ -f "$recon" ] || step revisits_recon "$PY" -m reloc.cli.recon --checkpoints $configs \
+                --out "$recon" || { shift; continue; }
+              cp "$recon" "$OUT/revisits_recon.json"
               # shellcheck disable=SC2086
               INT=1 step revisits_eval "$PY" -m reloc.cli.eval --map "$WORK/map" --runs "$WORK/revisits" \
-                --recon "$WORK/revisits_recon.json" \
+                --recon "$recon" \
                 --eval.retrieval oracle --eval.methods ${EVAL_METHODS:-6dgs-paper 6dgs-improved pnp pnp-refined novel-pnp novel-pnp-refined} \
                 --eval.device "$DEV" --out "$WORK/revisits_eval" ${EVAL_ARGS:-}
               for f in summary.json report.md pose_errors_per_rank.png; do cp "$WORK/revisits_eval/$f" "$OUT/revisits_$f" 2>/dev/null; done ;;
