@@ -476,7 +476,8 @@ def evaluate(cfg: EvalStage) -> dict:
     from reloc.eval.localize import evaluate as localize_queries
     from reloc.eval.panels import render_panels
     from reloc.eval.report import write_outputs
-    from reloc.eval.view_quality import summarise_view_quality, view_quality
+    from reloc.eval.view_quality import TEXTURED, TexturedMaps, summarise_view_quality, view_quality
+    from reloc.pose.estimators import EstimatorContext, make_estimator
 
     fresh_random_state()
     recon_results = None
@@ -492,5 +493,15 @@ def evaluate(cfg: EvalStage) -> dict:
     if cfg.view_quality:
         queries = load_queries(cfg.map, cfg.queries, list(submaps.entries.values()))
         variants = sorted({r["variant"] for r in records})
-        quality = summarise_view_quality(view_quality(queries, submaps, variants, cfg.out))
+        records_vq = view_quality(queries, submaps, variants, cfg.out)
+        context = EstimatorContext(cfg.eval)
+        if any("texture" in make_estimator(m, context).config_fields for m in cfg.eval.methods):
+            # The renders the -textured methods match against, at the same poses.
+            records_vq = view_quality(
+                queries,
+                TexturedMaps(submaps, cfg.eval.texture, cfg.eval.device),
+                [v + TEXTURED for v in variants],
+                cfg.out,
+            )
+        quality = summarise_view_quality(records_vq)
     return write_outputs(records, cfg.out, cfg.eval.top_k, recon_results, panels, quality)

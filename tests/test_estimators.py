@@ -86,9 +86,11 @@ def test_registry_resolves_every_method_and_refuses_unknown_ones():
             "6dgs-paper",
             "pnp",
             "novel-pnp",
+            "novel-pnp-textured",
             "6dgs-improved-refined",
             "pnp-refined",
             "novel-pnp-refined",
+            "novel-pnp-textured-refined",
         )
     )
     assert DEFAULT_METHODS == ("6dgs-improved", "6dgs-paper", "pnp")
@@ -97,10 +99,13 @@ def test_registry_resolves_every_method_and_refuses_unknown_ones():
     assert [built[m].mode for m in ("6dgs-improved", "6dgs-paper")] == ["improved", "paper"]
     assert isinstance(built["6dgs-paper"], SixDGSEstimator) and isinstance(built["pnp"], PnPEstimator)
     assert isinstance(built["novel-pnp"], NovelPnPEstimator) and "novel_pnp" in built["novel-pnp"].config_fields
+    assert "texture" not in built["novel-pnp"].config_fields and not built["novel-pnp"].textured
+    assert built["novel-pnp-textured"].textured and "texture" in built["novel-pnp-textured"].config_fields
     for method, base, cls in (
         ("6dgs-improved-refined", "6dgs-improved", SixDGSEstimator),
         ("pnp-refined", "pnp", PnPEstimator),
         ("novel-pnp-refined", "novel-pnp", NovelPnPEstimator),
+        ("novel-pnp-textured-refined", "novel-pnp-textured", NovelPnPEstimator),
     ):
         refined = built[method]
         assert isinstance(refined, Refined) and isinstance(refined.base, cls) and refined.prior_method == base
@@ -109,7 +114,8 @@ def test_registry_resolves_every_method_and_refuses_unknown_ones():
     with pytest.raises(
         ValueError,
         match=r"unknown pose estimation method 'pnp-fine'; registered: \['6dgs-improved', "
-        r"'6dgs-paper', 'pnp', 'novel-pnp', '6dgs-improved-refined', 'pnp-refined', 'novel-pnp-refined'\]",
+        r"'6dgs-paper', 'pnp', 'novel-pnp', 'novel-pnp-textured', '6dgs-improved-refined', 'pnp-refined', "
+        r"'novel-pnp-refined', 'novel-pnp-textured-refined'\]",
     ):
         make_estimator("pnp-fine", ctx)
 

@@ -123,9 +123,10 @@ print(*finished_runs(Path(sys.argv[1])).values())' "$WORK/revisits") || exit 1
               # shellcheck disable=SC2086
               INT=1 step revisits_eval "$PY" -m reloc.cli.eval --map "$WORK/map" --runs "$WORK/revisits" \
                 --recon "$recon" \
-                --eval.retrieval oracle --eval.methods ${EVAL_METHODS:-6dgs-paper 6dgs-improved pnp pnp-refined novel-pnp novel-pnp-refined} \
+                --eval.retrieval oracle --eval.methods ${EVAL_METHODS:-6dgs-paper 6dgs-improved pnp pnp-refined novel-pnp novel-pnp-textured novel-pnp-textured-refined} \
                 --eval.device "$DEV" --out "$WORK/revisits_eval" ${EVAL_ARGS:-}
-              for f in summary.json report.md pose_errors_per_rank.png; do cp "$WORK/revisits_eval/$f" "$OUT/revisits_$f" 2>/dev/null; done ;;
+              for f in summary.json report.md pose_errors_per_rank.png results.jsonl view_quality.jsonl; do
+                cp "$WORK/revisits_eval/$f" "$OUT/revisits_$f" 2>/dev/null; done ;;
     *) echo "unknown step $1 (build, parity, loss-graph, train METHOD, sixdgs-s3li, sixdgs-demo, pnp, throughput, revisits)" >&2; exit 2 ;;
   esac
   shift

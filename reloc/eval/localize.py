@@ -34,6 +34,7 @@ from reloc.pose.pnp import PnPConfig, Reference
 from reloc.pose.refine import RefineConfig
 from reloc.pose.sixdgs import SixDGSConfig
 from reloc.pose.sixdgs_train import TrainConfig
+from reloc.pose.textured import TextureConfig
 from reloc.train.runs import INDEX, finished_runs
 from splatmap.camera import c2w_cv_from_gl, c2w_gl_from_cv
 from splatmap.mapdata import Query, SubmapEntry, load_map, load_queries
@@ -67,6 +68,8 @@ class EvalConfig:
     pnp: PnPConfig = field(default_factory=PnPConfig)
     novel_pnp: NovelPnPConfig = field(default_factory=NovelPnPConfig)
     """novel-pnp: where its reference views are rendered and how many a query is matched with."""
+    texture: TextureConfig = field(default_factory=TextureConfig)
+    """The `-textured` methods: how the keyframes colour the map's renders (`reloc.pose.textured`)."""
     sixdgs: SixDGSConfig = field(default_factory=SixDGSConfig)
     """6DGS settings used when a module is missing and --train-missing is given; an existing module keeps its own."""
     sixdgs_train: TrainConfig = field(default_factory=TrainConfig)
@@ -250,7 +253,7 @@ def evaluate(
         raise ValueError(f"--eval.map ideal has no Gaussians for {gaussian_only} (6DGS); choose other --eval.methods")
     out.mkdir(parents=True, exist_ok=True)
     config = json.loads(json.dumps(asdict(cfg), default=str))
-    for section in ("refine", "novel_pnp"):
+    for section in ("refine", "novel_pnp", "texture"):
         if not any(section in e.config_fields for e in estimators.values()):
             del config[section]  # unused, so it neither splits evaluations nor refuses ones from before it existed
     if cfg.retrieval == "retrieved":

@@ -36,6 +36,24 @@ from splatmap.camera import c2w_cv_from_gl, invert_rigid
 from splatmap.mapdata import Query
 
 METRICS = ("psnr", "ssim", "lpips", "coverage")
+TEXTURED = "+keyframe-texture"
+"""Suffix of a variant rendered with its keyframes' colours on its map's depth (`TexturedMaps`)."""
+
+
+class TexturedMaps:
+    """`submaps` (a `TrainedSubmaps` or `IdealSubmaps`) whose variant `V + TEXTURED` is variant `V`
+    rendered by `reloc.pose.textured` (depth and coverage are `V`'s; colours the keyframes')."""
+
+    def __init__(self, submaps, cfg, device: str = "cpu"):
+        self.submaps, self.cfg, self.device = submaps, cfg, device
+
+    def get(self, name: str, variant: str):
+        from reloc.pose.textured import textured
+
+        if not variant.endswith(TEXTURED):
+            return None
+        sm = self.submaps.get(name, variant.removesuffix(TEXTURED))
+        return None if sm is None else textured(sm, self.cfg, self.device)
 
 
 def masked_psnr(render: np.ndarray, image: np.ndarray, mask: np.ndarray) -> float:

@@ -23,6 +23,7 @@ from .refine import RefineConfig, refine_pose
 from .scene import GaussianScene
 from .sixdgs import Mode, SixDGS, SixDGSConfig, estimate_pose
 from .sixdgs_train import TrainConfig, load_sixdgs, sixdgs_path, train_sixdgs, views_from_submap
+from .textured import TextureConfig, textured
 
 
 class EstimatorSettings(Protocol):
@@ -34,6 +35,7 @@ class EstimatorSettings(Protocol):
     pnp: PnPConfig
     pnp_references: int
     novel_pnp: NovelPnPConfig
+    texture: TextureConfig
     refine: RefineConfig
     device: str
 
@@ -130,20 +132,24 @@ class PnPEstimator:
 
 class NovelPnPEstimator:
     """PnP against views rendered from the candidate's map at poses a revisit could have
-    (`reloc.pose.novel_pnp`), built once per submap and saved beside its run. Confidence: the
-    inlier share of the correspondences."""
+    (`reloc.pose.novel_pnp`), built once per submap and saved beside its run; `textured`: the
+    views' colours come from the submap's keyframes (`reloc.pose.textured`), their depth from the
+    map. Confidence: the inlier share of the correspondences."""
 
-    config_fields = frozenset({"novel_pnp", "pnp"})
     prior_method = None
 
-    def __init__(self, ctx: EstimatorContext):
-        self.ctx = ctx
+    def __init__(self, ctx: EstimatorContext, textured: bool = False):
+        self.ctx, self.textured = ctx, textured
+        self.config_fields = frozenset({"novel_pnp", "pnp"} | ({"texture"} if textured else set()))
 
     def prepare(self, submap: TrainedSubmap) -> NovelReferences:
         s = self.ctx.settings
+        texture = s.texture if self.textured else None
         # The views' features are kept with them, not in the shared matcher's cache of keyframes.
-        build = lambda: build_references(submap, self.ctx.matcher().matcher, s.pnp.matcher, s.novel_pnp)
-        return prepared(submap, ("novel-pnp", s.novel_pnp, s.pnp.matcher), build)
+        build = lambda: build_references(
+            submap, self.ctx.matcher().matcher, s.pnp.matcher, s.novel_pnp, texture, s.device
+        )
+        return prepared(submap, ("novel-pnp", s.novel_pnp, s.pnp.matcher, texture), build)
 
     def estimate(self, query: QueryImage, candidate: Candidate, prior: PoseResult | None = None) -> PoseResult:
         t0 = time.perf_counter()
@@ -160,10 +166,10 @@ class Refined:
     (above every unverified one); otherwise the base's pose and confidence stay. A failed base is
     the result."""
 
-    def __init__(self, ctx: EstimatorContext, base: str):
-        self.ctx, self.prior_method = ctx, base
+    def __init__(self, ctx: EstimatorContext, base: str, textured: bool = False):
+        self.ctx, self.prior_method, self.textured = ctx, base, textured
         self.base = make_estimator(base, ctx)
-        self.config_fields = self.base.config_fields | {"refine", "pnp"}
+        self.config_fields = self.base.config_fields | {"refine", "pnp"} | ({"texture"} if textured else set())
 
     def prepare(self, submap: TrainedSubmap):
         return self.base.prepare(submap)
@@ -175,9 +181,9 @@ class Refined:
             return coarse
         t0 = time.perf_counter()
         s = self.ctx.settings
-        fine = refine_pose(
-            query.image, query.K, coarse.c2w_cv, candidate.submap.render, self.ctx.matcher(), s.refine, s.pnp
-        )
+        submap = candidate.submap
+        render = textured(submap, s.texture, s.device).render if self.textured else submap.render
+        fine = refine_pose(query.image, query.K, coarse.c2w_cv, render, self.ctx.matcher(), s.refine, s.pnp)
         return replace(
             fine,
             confidence=fine.confidence if fine.verified else coarse.confidence,
@@ -191,9 +197,11 @@ ESTIMATORS: dict[str, Callable[[EstimatorContext], PoseEstimator]] = {
     "6dgs-paper": lambda ctx: SixDGSEstimator(ctx, "paper"),
     "pnp": PnPEstimator,
     "novel-pnp": NovelPnPEstimator,
+    "novel-pnp-textured": lambda ctx: NovelPnPEstimator(ctx, textured=True),
     "6dgs-improved-refined": lambda ctx: Refined(ctx, "6dgs-improved"),
     "pnp-refined": lambda ctx: Refined(ctx, "pnp"),
     "novel-pnp-refined": lambda ctx: Refined(ctx, "novel-pnp"),
+    "novel-pnp-textured-refined": lambda ctx: Refined(ctx, "novel-pnp-textured", textured=True),
 }
 """Method name -> factory of its estimator. `6dgs-<mode>`: 6DGS; `pnp`: the paper's baseline;
 `novel-pnp`: PnP against views rendered at revisit poses; `<method>-refined`: render-and-compare

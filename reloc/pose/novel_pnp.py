@@ -41,6 +41,7 @@ from splatmap.submap import load_submap, read_lidar
 from .estimator import PoseResult, TrainedSubmap
 from .features import Features, Matcher
 from .pnp import PnPConfig, Reference, solve_pooled
+from .textured import TextureConfig, textured
 
 FORMAT = 1
 """Version of the saved references; a saved file of another version is rebuilt."""
@@ -274,10 +275,16 @@ class NovelReferences:
 
 
 def build_references(
-    submap: TrainedSubmap, matcher: Matcher, matcher_name: str, cfg: NovelPnPConfig
+    submap: TrainedSubmap,
+    matcher: Matcher,
+    matcher_name: str,
+    cfg: NovelPnPConfig,
+    texture: TextureConfig | None = None,
+    device: str = "cpu",
 ) -> NovelReferences:
     """`submap`'s reference views, loaded from `submap.cache_dir` when saved there for the same
-    settings and checkpoint, else rendered (and saved when the submap has a `cache_dir`)."""
+    settings and checkpoint, else rendered (and saved when the submap has a `cache_dir`). With
+    `texture`, the views are coloured by the submap's keyframes (`reloc.pose.textured`, on `device`)."""
     sub = load_submap(submap.entry.path, check_images=False)
     kfs = sorted(sub.keyframes, key=lambda k: (k.timestamp if k.timestamp is not None else 0.0, k.name))
     K = kfs[0].intrinsics.K()
@@ -290,6 +297,8 @@ def build_references(
         "step": submap.step,
         "size": [width, height],
     }
+    if texture is not None:
+        key["texture"] = asdict(texture)
     path = None
     if submap.cache_dir is not None:
         digest = hashlib.blake2b(json.dumps(key, sort_keys=True).encode(), digest_size=6).hexdigest()
@@ -299,9 +308,10 @@ def build_references(
             return cached
     poses = sample_reference_poses(np.stack([c2w_cv_from_gl(k.c2w_gl) for k in kfs]), read_lidar(sub.lidar_path), cfg)
     up = np.asarray(cfg.up, np.float64) / np.linalg.norm(cfg.up)
+    render = submap.render if texture is None else textured(submap, texture, device).render
     images, depths, kept, features = [], [], [], []
     for c2w in track(poses, description=f"rendering reference views of {submap.entry.name}", transient=True):
-        rgb, depth = submap.render(c2w, K, width, height)
+        rgb, depth = render(c2w, K, width, height)
         ground = below_horizon(c2w, K, width, height, up)
         if (depth[ground] > 0).mean() < cfg.min_coverage:
             continue

@@ -1,0 +1,172 @@
+"""Keyframe-textured renders: a submap's map gives the depth seen from any pose, its keyframes the
+colour of every pixel (image-based texturing on the map's geometry).
+
+Gaussians trained on one forward pass render revisit viewpoints with their learnt colours, which
+are blurred where the keyframes saw the ground far away or at a grazing angle and invented where
+they never saw it; a matcher finds little texture in such a render. The geometry is what the
+geometric losses make right, and the keyframes hold the texture at the sensor's resolution. So
+`TexturedSubmap.render` draws the wrapped submap's depth at the pose, lifts every pixel to the
+submap frame, and takes its colour from the keyframes that see that point unoccluded (their own
+rendered depth there agrees within `occlusion_rel`), weighting each by how finely it sampled the
+surface: `exp(-sharpness * (footprint / finest - 1))`, footprint = the keyframe pixel's size on the
+surface (distance / focal length / |cos| of the incidence angle). Pixels no keyframe sees keep the
+map's own colour. Depth stays the map's, so PnP on such a render lifts keypoints exactly as on a
+plain one, and the better the map's geometry, the more of the render is the true texture.
+
+Frames: submap frame in metres; cameras `c2w_cv` camera-to-submap in OpenCV axes; `K` with pixel
+centres at +0.5 (the `reloc.pose.estimator.TrainedSubmap` interface this wraps and implements).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Hashable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from splatmap.camera import normals_from_depth, points_from_depth
+from splatmap.submap import load_submap
+
+from .estimator import TrainedSubmap, prepared
+
+
+@dataclass(frozen=True)
+class TextureConfig:
+    """Which keyframe pixels colour a render, and how they are blended."""
+
+    occlusion_rel: float = 0.05
+    """A keyframe sees a point when its own rendered depth at the point's pixel is within this share
+    of the point's distance along its axis (a farther surface in front hides it otherwise)."""
+    sharpness: float = 8.0
+    """Blend weight `exp(-sharpness * (footprint / finest - 1))`: a keyframe that sampled the surface
+    12 % coarser than the finest one counts 0.38 of it (0 would average every keyframe that sees
+    the point; large values pick the finest alone, with seams between keyframes)."""
+    min_cos: float = 0.1
+    """Incidence cosines are clamped here (a ray along the surface would have an infinite footprint)."""
+
+
+class TexturedSubmap:
+    """`submap` with its renders coloured by its keyframes (module docstring); everything else
+    (`reference`, `entry`, `run`, …) is `submap`'s. Keyframe images and their rendered depths are
+    loaded on first use and kept (`[J, 3, H, W]` and `[J, 1, H, W]` floats on `device`)."""
+
+    def __init__(self, submap: TrainedSubmap, cfg: TextureConfig = TextureConfig(), device: str = "cpu"):
+        self.base, self.cfg, self.device = submap, cfg, device
+        self.entry, self.run, self.pipeline, self.step = submap.entry, submap.run, submap.pipeline, submap.step
+        self.prepared: dict[Hashable, Any] = {}
+        self.cache_dir: Path | None = submap.cache_dir
+        self._keyframes: tuple[torch.Tensor, ...] | None = None
+
+    def reference(self, frame: str):
+        return self.base.reference(frame)
+
+    def keyframes(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """`(images [J, 3, H, W] in [0, 1], depths [J, 1, H, W], w2c_cv [J, 4, 4], K [J, 3, 3])` of
+        every keyframe of the submap, depth rendered by the wrapped map at its pose."""
+        if self._keyframes is None:
+            dev = self.device
+            names = [kf.name for kf in load_submap(self.entry.path, check_images=False).keyframes]
+            refs = [self.base.reference(n) for n in names]
+            images = torch.stack([torch.as_tensor(np.asarray(r.image, np.float32)) for r in refs])
+            if images.max() > 1.0:
+                images = images / 255.0
+            c2w = torch.as_tensor(np.stack([r.c2w_cv for r in refs]), dtype=torch.float64)
+            self._keyframes = (
+                images.permute(0, 3, 1, 2).contiguous().to(dev),
+                torch.as_tensor(np.stack([r.depth for r in refs]), dtype=torch.float32)[:, None].to(dev),
+                torch.linalg.inv(c2w).to(dev),
+                torch.as_tensor(np.stack([r.K for r in refs]), dtype=torch.float64).to(dev),
+            )
+        return self._keyframes
+
+    @torch.no_grad()
+    def render(self, c2w_cv: np.ndarray, K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+        """`(rgb [height, width, 3] uint8, depth [height, width])` from camera-to-submap `c2w_cv`:
+        the wrapped map's depth, the keyframes' colours where they see the surface, the map's
+        colour elsewhere."""
+        rgb, depth = self.base.render(c2w_cv, K, width, height)
+        colour, seen = texture(
+            torch.as_tensor(np.asarray(depth), dtype=torch.float32),
+            np.asarray(K, np.float64),
+            np.asarray(c2w_cv, np.float64),
+            *self.keyframes(),
+            self.cfg,
+        )
+        out = np.asarray(rgb).copy()
+        seen_np = seen.cpu().numpy()
+        out[seen_np] = (colour[seen].cpu().numpy() * 255 + 0.5).clip(0, 255).astype(np.uint8)
+        return out, depth
+
+
+def textured(submap: TrainedSubmap, cfg: TextureConfig, device: str = "cpu") -> TexturedSubmap:
+    """`submap` as a `TexturedSubmap` for `cfg` on `device`, one per submap (estimators share its
+    keyframes)."""
+    return prepared(submap, ("textured", cfg, device), lambda: TexturedSubmap(submap, cfg, device))
+
+
+def texture(
+    depth: torch.Tensor,
+    K: np.ndarray,
+    c2w_cv: np.ndarray,
+    images: torch.Tensor,
+    depths: torch.Tensor,
+    w2c_kf: torch.Tensor,
+    K_kf: torch.Tensor,
+    cfg: TextureConfig = TextureConfig(),
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """`(colour [H, W, 3] in [0, 1], seen [H, W] bool)` of a view with z-depth `depth [H, W]`
+    (0 = empty), intrinsics `K [3, 3]` and pose `c2w_cv [4, 4]`, from keyframes `images
+    [J, 3, h, w]`, their z-depths `depths [J, 1, h, w]`, poses `w2c_kf [J, 4, 4]` and intrinsics
+    `K_kf [J, 3, 3]` (module docstring). `seen`: some keyframe sees the pixel's surface point."""
+    dev = images.device
+    h, w = depth.shape
+    if not (depth > 0).any():
+        return torch.zeros(h, w, 3, device=dev), torch.zeros(h, w, dtype=torch.bool, device=dev)
+    d = depth.to(dev, torch.float64)[..., None]
+    Kt = torch.as_tensor(K, dtype=torch.float64, device=dev)
+    c2w = torch.as_tensor(c2w_cv, dtype=torch.float64, device=dev)
+    normal_cam, has_normal = normals_from_depth(d, Kt)
+    valid = (d[..., 0] > 0).reshape(-1)
+    pts = (points_from_depth(d, Kt).reshape(-1, 3) @ c2w[:3, :3].T + c2w[:3, 3])[valid]
+    # A pixel without a normal (the render's edge) gets the incidence of its own ray.
+    normal = (normal_cam.reshape(-1, 3) @ c2w[:3, :3].T)[valid]
+    normal = torch.where(has_normal.reshape(-1, 1)[valid], normal, F.normalize(c2w[:3, 3] - pts, dim=-1))
+
+    J, _, kh, kw = images.shape
+    footprint = torch.full((J, len(pts)), torch.inf, dtype=torch.float64, device=dev)
+    grids = []
+    for j in range(J):
+        pc = pts @ w2c_kf[j, :3, :3].T + w2c_kf[j, :3, 3]
+        z = pc[:, 2]
+        u = K_kf[j, 0, 0] * pc[:, 0] / z.clamp_min(1e-6) + K_kf[j, 0, 2]
+        v = K_kf[j, 1, 1] * pc[:, 1] / z.clamp_min(1e-6) + K_kf[j, 1, 2]
+        grid = torch.stack([2 * u / kw - 1, 2 * v / kh - 1], dim=-1).to(torch.float32)[None, None]
+        grids.append(grid)
+        inside = (z > 1e-3) & (u >= 0) & (u < kw) & (v >= 0) & (v < kh)
+        kf_depth = F.grid_sample(depths[j : j + 1], grid, mode="nearest", align_corners=False)[0, 0, 0]
+        visible = inside & (kf_depth > 0) & ((kf_depth - z).abs() <= cfg.occlusion_rel * z)
+        centre = torch.linalg.inv(w2c_kf[j])[:3, 3]
+        ray = F.normalize(centre - pts, dim=-1)
+        cos = (ray * normal).sum(-1).abs().clamp_min(cfg.min_cos)
+        size = torch.linalg.norm(centre - pts, dim=-1) / K_kf[j, 0, 0] / cos
+        footprint[j] = torch.where(visible, size, torch.inf)
+    finest = footprint.min(0).values
+    seen = torch.isfinite(finest)
+    weight = torch.exp(-cfg.sharpness * (footprint / finest.clamp_min(1e-12) - 1)).nan_to_num(0.0)
+    weight = torch.where(torch.isfinite(footprint), weight, 0.0).to(torch.float32)
+    colour = torch.zeros(len(pts), 3, dtype=torch.float32, device=dev)
+    for j in range(J):
+        if weight[j].max() < 1e-4:
+            continue
+        sampled = F.grid_sample(images[j : j + 1], grids[j], mode="bilinear", align_corners=False)[0, :, 0].T
+        colour += weight[j, :, None] * sampled
+    colour /= weight.sum(0).clamp_min(1e-12)[:, None]
+    full = torch.zeros(h * w, 3, dtype=torch.float32, device=dev)
+    full[valid] = colour
+    seen_full = torch.zeros(h * w, dtype=torch.bool, device=dev)
+    seen_full[valid] = seen
+    return full.reshape(h, w, 3), seen_full.reshape(h, w)

@@ -1,0 +1,112 @@
+"""Keyframe-textured renders (reloc.pose.textured) against closed forms: a plane whose colour is
+linear in its coordinates, seen by fronto-parallel keyframes, textures a novel view exactly; a
+surface a keyframe sees behind a nearer one takes none of its colour; the finer of two keyframes
+colours the view; and on a generated world's exact terrain a held-out keyframe is textured by its
+neighbours close to its own image."""
+
+import numpy as np
+import torch
+
+from reloc.eval.ideal_map import IDEAL, IdealSubmaps
+from reloc.pose.textured import TextureConfig, TexturedSubmap, texture
+from splatmap.camera import invert_rigid, rigid
+from splatmap.submap import load_submap
+
+W, H, F = 64, 48, 40.0
+K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1.0]])
+
+
+def plane_colour(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """`[..., 3]` colour of the plane at its coordinates `(x, y)`: linear, inside (0, 1) on the views."""
+    return np.stack([0.5 + 0.03 * x, 0.5 - 0.02 * y, 0.4 + 0.01 * (x + y)], axis=-1)
+
+
+def view_of_plane(centre: np.ndarray, plane_z: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`(image [H, W, 3], depth [H, W], c2w_cv)` of a camera at `centre` looking along +z at the
+    plane z = `plane_z`, its colours sampled at the pixel centres' rays."""
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    z = plane_z - centre[2]
+    x = centre[0] + (u - K[0, 2]) / F * z
+    y = centre[1] + (v - K[1, 2]) / F * z
+    return plane_colour(x, y), np.full((H, W), z), rigid(np.eye(3), centre)
+
+
+def keyframe_tensors(views: list[tuple[np.ndarray, np.ndarray, np.ndarray]]):
+    images = torch.tensor(np.stack([v[0] for v in views]), dtype=torch.float32).permute(0, 3, 1, 2)
+    depths = torch.tensor(np.stack([v[1] for v in views]), dtype=torch.float32)[:, None]
+    w2c = torch.tensor(np.stack([invert_rigid(v[2]) for v in views]))
+    return images, depths, w2c, torch.tensor(np.stack([K] * len(views)))
+
+
+def test_a_linear_plane_textures_a_novel_view_exactly():
+    keyframe = view_of_plane(np.zeros(3), 10.0)
+    image, depth, c2w = view_of_plane(np.array([0.6, -0.4, 2.0]), 10.0)
+    colour, seen = texture(torch.tensor(depth, dtype=torch.float32), K, c2w, *keyframe_tensors([keyframe]))
+    # Bilinear interpolation of a linear image is exact where all four samples are inside.
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    ku = (0.6 + (u - K[0, 2]) / F * 8.0) * F / 10.0 + K[0, 2]
+    kv = (-0.4 + (v - K[1, 2]) / F * 8.0) * F / 10.0 + K[1, 2]
+    interior = (ku > 0.5) & (ku < W - 0.5) & (kv > 0.5) & (kv < H - 0.5)
+    assert interior.mean() > 0.6 and seen.numpy()[interior].all()
+    np.testing.assert_allclose(colour.numpy()[interior], image[interior], atol=2e-5)
+    inside = (ku >= 0) & (ku < W) & (kv >= 0) & (kv < H)
+    np.testing.assert_array_equal(seen.numpy(), inside)
+
+
+def test_a_surface_hidden_from_a_keyframe_takes_none_of_its_colour():
+    keyframe = list(view_of_plane(np.zeros(3), 10.0))
+    # A red occluder 5 m in front of the keyframe over its left half.
+    keyframe[0] = keyframe[0].copy()
+    keyframe[0][:, : W // 2] = (1.0, 0.0, 0.0)
+    keyframe[1] = keyframe[1].copy()
+    keyframe[1][:, : W // 2] = 5.0
+    _, depth, c2w = view_of_plane(np.zeros(3), 10.0)  # the plane behind the occluder, from the same place
+    colour, seen = texture(torch.tensor(depth, dtype=torch.float32), K, c2w, *keyframe_tensors([keyframe]))
+    assert not seen.numpy()[:, : W // 2].any() and seen.numpy()[:, W // 2 :].all()
+    assert (colour.numpy()[seen.numpy()][:, 1] > 0.3).all()  # no red where the plane is coloured
+
+
+def test_the_finer_keyframe_colours_the_view():
+    near = view_of_plane(np.array([0.0, 0.0, 4.0]), 10.0)
+    far = list(view_of_plane(np.array([0.0, 0.0, -10.0]), 10.0))
+    far[0] = np.full_like(far[0], 0.9)  # a far keyframe that disagrees
+    _, depth, c2w = view_of_plane(np.array([0.0, 0.0, 5.0]), 10.0)
+    colour, seen = texture(torch.tensor(depth, dtype=torch.float32), K, c2w, *keyframe_tensors([far, near]))
+    expected, _, _ = view_of_plane(np.array([0.0, 0.0, 5.0]), 10.0)
+    # The near keyframe's footprint is 6/20 of the far one's: its weight is e^8 times larger.
+    np.testing.assert_allclose(colour.numpy()[seen.numpy()], expected[seen.numpy()], atol=2e-3)
+    blended, _ = texture(
+        torch.tensor(depth, dtype=torch.float32), K, c2w, *keyframe_tensors([far, near]), TextureConfig(sharpness=0.0)
+    )
+    np.testing.assert_allclose(blended.numpy()[seen.numpy()], (expected[seen.numpy()] + 0.9) / 2, atol=2e-3)
+
+
+def test_neighbours_texture_a_held_out_keyframe_of_the_exact_terrain(tiny_world):
+    """The world's terrain renderer gives exact depth; the other keyframes' images then texture a
+    keyframe's view close to its own image (resampled: blurred by under a pixel)."""
+    ideal = IdealSubmaps(tiny_world).get("submap_000", IDEAL)
+    names = [k.name for k in load_submap(ideal.entry.path, check_images=False).keyframes]
+    held = names[len(names) // 2]
+    textured = TexturedSubmap(ideal)
+    ref = ideal.reference(held)
+    images, depths, w2c, Ks = textured.keyframes()
+    others = [i for i, n in enumerate(names) if n != held]
+    colour, seen = texture(
+        torch.tensor(ref.depth, dtype=torch.float32),
+        ref.K,
+        ref.c2w_cv,
+        images[others],
+        depths[others],
+        w2c[others],
+        Ks[others],
+    )
+    seen = seen.numpy()
+    truth = ref.image.astype(np.float64) / 255
+    psnr = -10 * np.log10(((colour.numpy()[seen] - truth[seen]) ** 2).mean())
+    ground = ref.depth > 0
+    assert seen.sum() > 0.5 * ground.sum()
+    assert psnr > 24.0, psnr
+    rgb, depth = textured.render(ref.c2w_cv, ref.K, ref.image.shape[1], ref.image.shape[0])
+    np.testing.assert_array_equal(depth, ref.depth)  # the map's depth is kept
+    with_itself = -10 * np.log10((((rgb[seen] / 255.0) - truth[seen]) ** 2).mean())
+    assert with_itself > psnr + 1.0  # itself among the keyframes, it weighs most
