@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from reloc.eval.ideal_map import IDEAL, IdealSubmaps
-from reloc.pose.textured import TextureConfig, TexturedSubmap, texture
+from reloc.pose.textured import TextureConfig, TexturedSubmap, keyframe_mesh, texture
 from splatmap.camera import invert_rigid, rigid
 from splatmap.submap import load_submap
 
@@ -110,3 +110,68 @@ def test_neighbours_texture_a_held_out_keyframe_of_the_exact_terrain(tiny_world)
     np.testing.assert_array_equal(depth, ref.depth)  # the map's depth is kept
     with_itself = -10 * np.log10((((rgb[seen] / 255.0) - truth[seen]) ** 2).mean())
     assert with_itself > psnr + 1.0  # itself among the keyframes, it weighs most
+
+
+def test_a_keyframe_mesh_gives_a_plane_exactly_and_no_sheet_across_a_depth_edge():
+    keyframe = list(view_of_plane(np.zeros(3), 10.0))
+    keyframe[1] = keyframe[1].copy()
+    keyframe[1][16:32, 24:40] = 5.0  # a square 5 m ahead, in front of the plane
+    _, depths, w2c, Ks = keyframe_tensors([keyframe])
+    vertices, triangles = keyframe_mesh(depths[:, 0], w2c, Ks)
+    z = vertices[triangles][..., 2]
+    # The 64 cells across the square's edge are dropped, but for one triangle each of two corner
+    # cells whose diagonal leaves the square's corner pixel out.
+    assert len(triangles) == 2 * 47 * 63 - 2 * 64 + 2
+    assert ((np.ptp(z, axis=1) == 0) & np.isin(z[:, 0], (5.0, 10.0))).all()
+    # Seen from 1 m to the right, the plane (where no triangle stands in front of it) is at 10 m.
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(triangles))
+    c2w = rigid(np.eye(3), np.array([1.0, 0.0, 0.0]))
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    dirs = np.stack([(u - K[0, 2]) / F, (v - K[1, 2]) / F, np.ones_like(u)], -1).reshape(-1, 3)
+    rays = np.concatenate([np.broadcast_to(c2w[:3, 3], dirs.shape), dirs], -1).astype(np.float32)
+    t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().reshape(H, W)
+    hit = np.isfinite(t)
+    assert set(np.round(np.unique(t[hit]), 4)) == {5.0, 10.0}  # no sheet joins the two
+    # The square moved 8 px left, the plane 4: right of the square, the plane it hid is a hole.
+    assert np.allclose(t[17:31, 17:31], 5.0) and np.allclose(t[17:31, 37:40], 10.0) and not hit[17:31, 33:35].any()
+
+
+def test_keyframe_geometry_gives_the_ground_of_a_held_out_view(tiny_world):
+    """`geometry="keyframes"` on the exact terrain: the other keyframes' depth meshes give most of
+    a keyframe's ground at its pose, close to the truth."""
+    ideal = IdealSubmaps(tiny_world).get("submap_000", IDEAL)
+    names = [k.name for k in load_submap(ideal.entry.path, check_images=False).keyframes]
+    held = names[len(names) // 2]
+    ref = ideal.reference(held)
+    textured = TexturedSubmap(ideal, TextureConfig(geometry="keyframes"))
+    textured.keyframes()
+    others = [i for i, n in enumerate(names) if n != held]
+    textured._keyframes = tuple(t[others] for t in textured._keyframes)
+    depth = textured.keyframes_depth(ref.c2w_cv, ref.K, ref.image.shape[1], ref.image.shape[0])
+    truth = ref.depth
+    both = (depth > 0) & (truth > 0)
+    assert both.sum() > 0.6 * (truth > 0).sum()
+    assert np.median(np.abs(depth[both] - truth[both]) / truth[both]) < 0.01
+
+
+def test_dropping_the_unseen_leaves_only_what_the_keyframes_observed(tiny_world):
+    ideal = IdealSubmaps(tiny_world).get("submap_000", IDEAL)
+    kf = load_submap(ideal.entry.path, check_images=False).keyframes[-1]
+    ref = ideal.reference(kf.name)
+    c2w = rigid(yaw_180() @ ref.c2w_cv[:3, :3], ref.c2w_cv[:3, 3])  # the last keyframe turned round
+    h, w = ref.image.shape[:2]
+    kept_rgb, kept_depth = TexturedSubmap(ideal).render(c2w, ref.K, w, h)
+    rgb, depth = TexturedSubmap(ideal, TextureConfig(unseen="drop")).render(c2w, ref.K, w, h)
+    seen = depth > 0
+    assert 0 < seen.sum() < 0.9 * (kept_depth > 0).sum()
+    np.testing.assert_array_equal(depth[seen], kept_depth[seen])
+    np.testing.assert_array_equal(rgb[seen], kept_rgb[seen])
+    assert (rgb[~seen] == 0).all()
+
+
+def yaw_180() -> np.ndarray:
+    """A half turn about the submap frame's vertical (+z)."""
+    return np.diag([-1.0, -1.0, 1.0])

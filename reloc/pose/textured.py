@@ -10,8 +10,11 @@ submap frame, and takes its colour from the keyframes that see that point unoccl
 rendered depth there agrees within `occlusion_rel`), weighting each by how finely it sampled the
 surface: `exp(-sharpness * (footprint / finest - 1))`, footprint = the keyframe pixel's size on the
 surface (distance / focal length / |cos| of the incidence angle). Pixels no keyframe sees keep the
-map's own colour. Depth stays the map's, so PnP on such a render lifts keypoints exactly as on a
-plain one, and the better the map's geometry, the more of the render is the true texture.
+map's own colour and depth, or are left empty (`unseen="drop"`: only what the keyframes observed is
+matched). Depth stays the map's, so PnP on such a render lifts keypoints exactly as on a plain one,
+and the better the map's geometry, the more of the render is the true texture. The depth can also
+come from the keyframes alone (`geometry="keyframes"`: their rendered depths as meshes, cast from
+the view), for maps that are complete only from the keyframes' viewpoints.
 
 Frames: submap frame in metres; cameras `c2w_cv` camera-to-submap in OpenCV axes; `K` with pixel
 centres at +0.5 (the `reloc.pose.estimator.TrainedSubmap` interface this wraps and implements).
@@ -22,7 +25,7 @@ from __future__ import annotations
 from collections.abc import Hashable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -47,6 +50,22 @@ class TextureConfig:
     the point; large values pick the finest alone, with seams between keyframes)."""
     min_cos: float = 0.1
     """Incidence cosines are clamped here (a ray along the surface would have an infinite footprint)."""
+    geometry: Literal["render", "keyframes"] = "render"
+    """Where a view's depth comes from. render: the wrapped map rendered at the view's pose.
+    keyframes: the map's depth at its keyframes' poses (where it was trained to be right), each
+    keyframe's depth grid a triangle mesh (`keyframe_mesh`), cast from the view (open3d's
+    RaycastingScene): a map that is complete from its keyframes' viewpoints but not from others
+    (few, small Gaussians between the LiDAR's scan lines) still gives the view's ground."""
+    unseen: Literal["map", "drop"] = "map"
+    """Pixels no keyframe sees: map keeps the map's colour and depth there (what its Gaussians
+    learnt beyond the keyframes' views); drop leaves them empty (depth 0: no correspondence comes
+    from them), so only what the keyframes observed is matched."""
+    mesh_stride: int = 1
+    """keyframes: every `stride`-th keyframe pixel along each axis is a vertex (2 or 4 for large
+    images on a CPU)."""
+    mesh_max_step: float = 0.1
+    """keyframes: a triangle whose vertices' depths differ by more than this share of the nearest
+    is a depth edge (a boulder before the ground), not a surface, and is left out."""
 
 
 class TexturedSubmap:
@@ -60,6 +79,7 @@ class TexturedSubmap:
         self.prepared: dict[Hashable, Any] = {}
         self.cache_dir: Path | None = submap.cache_dir
         self._keyframes: tuple[torch.Tensor, ...] | None = None
+        self._scene = None
 
     def reference(self, frame: str):
         return self.base.reference(frame)
@@ -89,6 +109,8 @@ class TexturedSubmap:
         the wrapped map's depth, the keyframes' colours where they see the surface, the map's
         colour elsewhere."""
         rgb, depth = self.base.render(c2w_cv, K, width, height)
+        if self.cfg.geometry == "keyframes":
+            depth = self.keyframes_depth(c2w_cv, K, width, height)
         colour, seen = texture(
             torch.as_tensor(np.asarray(depth), dtype=torch.float32),
             np.asarray(K, np.float64),
@@ -99,7 +121,58 @@ class TexturedSubmap:
         out = np.asarray(rgb).copy()
         seen_np = seen.cpu().numpy()
         out[seen_np] = (colour[seen].cpu().numpy() * 255 + 0.5).clip(0, 255).astype(np.uint8)
+        if self.cfg.unseen == "drop":
+            out[~seen_np] = 0
+            depth = np.where(seen_np, depth, 0.0)
         return out, depth
+
+    def keyframes_depth(self, c2w_cv: np.ndarray, K: np.ndarray, width: int, height: int) -> np.ndarray:
+        """`[height, width]` z-depth at camera-to-submap `c2w_cv` from the keyframes' depths
+        (`TextureConfig.geometry`): their meshes' first hits, 0 where the rays hit none."""
+        import open3d as o3d  # on first use: the GPU image has no open3d, and geometry="render" needs none
+
+        if self._scene is None:
+            _, depths, w2c, Ks = self.keyframes()
+            vertices, triangles = keyframe_mesh(depths[:, 0], w2c, Ks, self.cfg.mesh_stride, self.cfg.mesh_max_step)
+            self._scene = o3d.t.geometry.RaycastingScene()
+            self._scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(triangles))
+        u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+        rays_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1).reshape(-1, 3)
+        dirs = rays_cam @ np.asarray(c2w_cv)[:3, :3].T  # unit z in the camera: t is the z-depth
+        origins = np.broadcast_to(np.asarray(c2w_cv)[:3, 3], dirs.shape)
+        rays = np.concatenate([origins, dirs], -1).astype(np.float32)
+        t = self._scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().reshape(height, width)
+        return np.where(np.isfinite(t), t, 0.0).astype(np.float64)
+
+
+def keyframe_mesh(
+    depths: torch.Tensor, w2c: torch.Tensor, K: torch.Tensor, stride: int = 1, max_step: float = 0.1
+) -> tuple[np.ndarray, np.ndarray]:
+    """`(vertices [V, 3] float32 submap frame, triangles [T, 3] uint32)`: each keyframe's z-depth
+    grid `depths [J, H, W]` (0 = none; poses `w2c [J, 4, 4]`, intrinsics `K [J, 3, 3]`) as a mesh:
+    every `stride`-th pixel lifted by its depth, two triangles per cell of four valid pixels,
+    except across depth edges (depths differing by more than `max_step` of the nearest)."""
+    vertices, triangles, offset = [], [], 0
+    st = stride
+    for d, w2c_j, K_j in zip(depths, w2c, K, strict=True):
+        d = d[st // 2 :: st, st // 2 :: st].double()
+        h, w = d.shape
+        K_s = K_j.clone().double()
+        K_s[:2] /= st  # the strided grid's pixel centres are the full grid's st // 2 + 0.5 + st * i
+        K_s[:2, 2] -= (st // 2 + 0.5) / st - 0.5
+        c2w = torch.linalg.inv(w2c_j.double())
+        p = points_from_depth(d[..., None], K_s).reshape(-1, 3) @ c2w[:3, :3].T + c2w[:3, 3]
+        idx = torch.arange(h * w).reshape(h, w)
+        quads = [idx[:-1, :-1], idx[1:, :-1], idx[:-1, 1:], idx[1:, 1:]]
+        flat = d.reshape(-1)
+        for tri in ((quads[0], quads[1], quads[2]), (quads[1], quads[3], quads[2])):
+            t = torch.stack([q.reshape(-1) for q in tri], -1)
+            z = flat[t]
+            ok = (z > 0).all(-1) & (z.max(-1).values <= (1 + max_step) * z.min(-1).values)
+            triangles.append((t[ok] + offset).numpy())
+        vertices.append(p.float().numpy())
+        offset += h * w
+    return np.concatenate(vertices), np.concatenate(triangles).astype(np.uint32)
 
 
 def textured(submap: TrainedSubmap, cfg: TextureConfig, device: str = "cpu") -> TexturedSubmap:
