@@ -133,7 +133,9 @@ class TexturedSubmap:
 
         if self._scene is None:
             _, depths, w2c, Ks = self.keyframes()
-            vertices, triangles = keyframe_mesh(depths[:, 0], w2c, Ks, self.cfg.mesh_stride, self.cfg.mesh_max_step)
+            vertices, triangles = keyframe_mesh(
+                depths[:, 0].cpu(), w2c.cpu(), Ks.cpu(), self.cfg.mesh_stride, self.cfg.mesh_max_step
+            )
             self._scene = o3d.t.geometry.RaycastingScene()
             self._scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(triangles))
         u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
