@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 import sys
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -32,6 +32,7 @@ from reloc.pose.sixdgs_train import TrainConfig
 from reloc.presets import Schedule
 from reloc.retrieval.descriptors import DEFAULT_DESCRIPTOR, DescriptorName
 from reloc.retrieval.index import IndexConfig
+from reloc.retrieval.verify import VerifyConfig
 from reloc.world.config import WorldConfig
 from splatmap.mapdata import load_map, load_queries
 from splatmap.submap import TRANSFORMS, SubmapFormatError
@@ -353,6 +354,10 @@ class RetrieveStage:
     """Candidate submaps kept per query."""
     device: str = "cpu"
     """Torch device for the learned descriptors."""
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
+    """Geometric verification: `--verify.top-k K` re-ranks each query's first K candidates by
+    epipolar inliers with their keyframes (`reloc.retrieval.verify`); the recall before it is kept
+    under "unverified"."""
 
 
 def retrieve(cfg: RetrieveStage) -> dict:
@@ -361,8 +366,9 @@ def retrieve(cfg: RetrieveStage) -> dict:
     from reloc.retrieval.descriptors import make_descriptor
     from reloc.retrieval.index import FrameIndex
     from reloc.retrieval.mapindex import default_index_dir
-    from reloc.retrieval.recall import summarise
+    from reloc.retrieval.recall import stats, summarise
     from reloc.retrieval.retrieve import retrieve_queries
+    from reloc.retrieval.verify import verify_candidates
 
     fresh_random_state()
     if cfg.top_frames < 1 or cfg.top_submaps < 1:
@@ -372,8 +378,14 @@ def retrieve(cfg: RetrieveStage) -> dict:
     queries = load_queries(cfg.map, cfg.queries, submaps=load_map(cfg.map))
     descriptor = make_descriptor(frames.meta["descriptor"], cfg.weights, cfg.device)
     results = retrieve_queries(frames, descriptor, queries, cfg.top_frames, cfg.top_submaps)
+    verified = {}
+    if cfg.verify.top_k > 0:
+        verified = {"unverified": summarise(results, frames.meta["submaps"]), "verify": asdict(cfg.verify)}
+        results = verify_candidates(results, cfg.map, cfg.verify)
+        verified["verify_ms_per_query"] = stats([r["verify_ms"] for r in results])
     out = {
         **summarise(results, frames.meta["submaps"]),
+        **verified,
         "descriptor": frames.meta["descriptor"],
         "index": str(folder),
         "map": str(cfg.map),

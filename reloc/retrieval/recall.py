@@ -18,7 +18,7 @@ def chance_recall(relevant: int, submaps: int, k: int) -> float:
     return 1.0 - comb(submaps - relevant, k) / comb(submaps, k) if k < submaps else 1.0
 
 
-def _stats(values: list[float]) -> dict:
+def stats(values: list[float]) -> dict:
     return {"mean": float(np.mean(values)), "median": float(np.median(values))} if values else None
 
 
@@ -54,9 +54,9 @@ def summarise(results: list[dict], submaps: int, ks: tuple[int, ...] = (1, 5)) -
                 for kind in sorted({r["revisit"] for r in positives})
                 for rs in [[r for r in positives if r["revisit"] == kind]]
             },
-            "hard_negatives": {"count": len(negatives), "top1_score": _stats(top1(negatives))},
-            "positives_top1_score": _stats(top1(positives)),
-            "ms_per_query": _stats([r["ms"] for r in results]),
+            "hard_negatives": {"count": len(negatives), "top1_score": stats(top1(negatives))},
+            "positives_top1_score": stats(top1(positives)),
+            "ms_per_query": stats([r["ms"] for r in results]),
         }
     )
     return summary
