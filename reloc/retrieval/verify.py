@@ -39,6 +39,9 @@ class VerifyConfig:
     """Distance to the epipolar line under which a match is an inlier (pixels)."""
     min_inliers: int = 15
     """A candidate with fewer inliers is not verified."""
+    max_side: int = 0
+    """Images are matched shrunk to at most this many pixels on their longer side (0: as they
+    are); `ransac_px` is in those pixels."""
 
     def __post_init__(self):
         if self.top_k < 0 or self.frames < 1 or self.min_inliers < 8:
@@ -75,7 +78,7 @@ def verify_candidates(
     out = []
     for r in track(results, description="verifying candidates"):
         start = time.perf_counter()
-        query = matcher.extract(_read(Path(r["image"])))
+        query = matcher.extract(_read(Path(r["image"]), cfg.max_side))
         head = [dict(c) for c in r["candidates"][: cfg.top_k]]
         for c in head:
             frames = [c["best_frame"]] + [
@@ -85,7 +88,7 @@ def verify_candidates(
             for frame in frames[: cfg.frames]:
                 if (c["submap"], frame) not in images:
                     raise KeyError(f"{map_root}: no keyframe {frame!r} in {c['submap']} (retrieved for {r['query']})")
-                ref = matcher.extract(_read(images[(c["submap"], frame)]))
+                ref = matcher.extract(_read(images[(c["submap"], frame)], cfg.max_side))
                 pairs = matcher.match(query, ref)
                 n = epipolar_inliers(query.keypoints[pairs[:, 0]], ref.keypoints[pairs[:, 1]], cfg.ransac_px)
                 if n > best:
@@ -106,9 +109,13 @@ def verify_candidates(
     return out
 
 
-def _read(path: Path) -> np.ndarray:
+def _read(path: Path, max_side: int = 0) -> np.ndarray:
     try:
         with Image.open(path) as img:
-            return np.asarray(img.convert("RGB"))
+            img = img.convert("RGB")
+            if max_side and max(img.size) > max_side:
+                scale = max_side / max(img.size)
+                img = img.resize((round(img.width * scale), round(img.height * scale)), Image.BILINEAR)
+            return np.asarray(img)
     except (OSError, ValueError) as err:
         raise ValueError(f"image {path} cannot be read ({err})") from err
