@@ -21,6 +21,7 @@ from reloc.cli import demo
 from reloc.cli.config_file import cli
 from reloc.cli.demo import DemoCommand, pick_submaps, run_demo, write_eval_queries
 from reloc.eval.localize import METHODS
+from reloc.eval.view_quality import TEXTURED
 from reloc.pipeline import IndexStage, ReconStage, RetrieveStage, StageError, index, recon, retrieve
 
 BIN = Path(sys.executable).parent
@@ -240,9 +241,11 @@ def test_reloc_eval_end_to_end(shared_runs, tmp_path):
             assert m["2m_10deg"] <= m["10m_15deg"]
     run = outputs / runs["regsplatfacto"].relative_to(shared)
     assert (run.parent / "sixdgs" / "effnet_lite0.pt").is_file()  # saved next to the checkpoint
-    assert len(list(run.parent.glob("novel_views_*.npz"))) == 1  # the novel-view references too
+    # The novel-view references too: novel-pnp's and novel-pnp-textured's.
+    assert len(list(run.parent.glob("novel_views_*.npz"))) == 2
     quality = summary["view_quality"]
-    assert set(quality) == {"regsplatfacto", "regsplatfacto-photo"}
+    variants = {"regsplatfacto", "regsplatfacto-photo"}
+    assert set(quality) == variants | {v + TEXTURED for v in variants}
     for kinds in quality.values():
         assert sum(k["queries"] for k in kinds.values()) == summary["queries"]
         assert all(k["coverage"] is None or 0.0 <= k["coverage"] <= 1.0 for k in kinds.values())
