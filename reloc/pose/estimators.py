@@ -162,9 +162,10 @@ class NovelPnPEstimator:
 
 class Refined:
     """Method `base`'s pose refined by render-and-compare (`reloc.pose.refine.refine_pose`, with
-    PnP's matcher and RANSAC settings). A pose its render verified gets confidence 1 + inlier share
-    (above every unverified one); otherwise the base's pose and confidence stay. A failed base is
-    the result."""
+    PnP's matcher and RANSAC settings), against keyframe-textured renders when `textured`
+    (`reloc.pose.textured`, the settings' `texture`). A pose its render verified gets confidence
+    1 + inlier share (above every unverified one); otherwise the base's pose and confidence stay. A
+    failed base is the result."""
 
     def __init__(self, ctx: EstimatorContext, base: str, textured: bool = False):
         self.ctx, self.prior_method, self.textured = ctx, base, textured
