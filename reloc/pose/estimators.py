@@ -162,15 +162,16 @@ class NovelPnPEstimator:
 
 class Refined:
     """Method `base`'s pose refined by render-and-compare (`reloc.pose.refine.refine_pose`, with
-    PnP's matcher and RANSAC settings), against keyframe-textured renders when `textured`
+    PnP's matcher and RANSAC settings), against keyframe-textured renders when the base's are
     (`reloc.pose.textured`, the settings' `texture`). A pose its render verified gets confidence
     1 + inlier share (above every unverified one); otherwise the base's pose and confidence stay. A
     failed base is the result."""
 
-    def __init__(self, ctx: EstimatorContext, base: str, textured: bool = False):
-        self.ctx, self.prior_method, self.textured = ctx, base, textured
+    def __init__(self, ctx: EstimatorContext, base: str):
+        self.ctx, self.prior_method = ctx, base
         self.base = make_estimator(base, ctx)
-        self.config_fields = self.base.config_fields | {"refine", "pnp"} | ({"texture"} if textured else set())
+        self.config_fields = self.base.config_fields | {"refine", "pnp"}
+        self.textured = "texture" in self.base.config_fields  # it renders what its base matched against
 
     def prepare(self, submap: TrainedSubmap):
         return self.base.prepare(submap)
@@ -202,7 +203,7 @@ ESTIMATORS: dict[str, Callable[[EstimatorContext], PoseEstimator]] = {
     "6dgs-improved-refined": lambda ctx: Refined(ctx, "6dgs-improved"),
     "pnp-refined": lambda ctx: Refined(ctx, "pnp"),
     "novel-pnp-refined": lambda ctx: Refined(ctx, "novel-pnp"),
-    "novel-pnp-textured-refined": lambda ctx: Refined(ctx, "novel-pnp-textured", textured=True),
+    "novel-pnp-textured-refined": lambda ctx: Refined(ctx, "novel-pnp-textured"),
 }
 """Method name -> factory of its estimator. `6dgs-<mode>`: 6DGS; `pnp`: the paper's baseline;
 `novel-pnp`: PnP against views rendered at revisit poses; `<method>-refined`: render-and-compare

@@ -31,6 +31,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from reloc.world.render import pixel_rays
 from splatmap.camera import normals_from_depth, points_from_depth
 from splatmap.submap import load_submap
 
@@ -91,9 +92,9 @@ class TexturedSubmap:
             dev = self.device
             names = [kf.name for kf in load_submap(self.entry.path, check_images=False).keyframes]
             refs = [self.base.reference(n) for n in names]
-            images = torch.stack([torch.as_tensor(np.asarray(r.image, np.float32)) for r in refs])
-            if images.max() > 1.0:
-                images = images / 255.0
+            # A reference image is uint8 or float in [0, 1] (`reloc.pose.pnp.Reference`).
+            scale = lambda image: 1 / 255 if np.asarray(image).dtype == np.uint8 else 1.0
+            images = torch.stack([torch.as_tensor(np.asarray(r.image, np.float32) * scale(r.image)) for r in refs])
             c2w = torch.as_tensor(np.stack([r.c2w_cv for r in refs]), dtype=torch.float64)
             self._keyframes = (
                 images.permute(0, 3, 1, 2).contiguous().to(dev),
@@ -138,11 +139,8 @@ class TexturedSubmap:
             )
             self._scene = o3d.t.geometry.RaycastingScene()
             self._scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(triangles))
-        u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
-        rays_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1).reshape(-1, 3)
-        dirs = rays_cam @ np.asarray(c2w_cv)[:3, :3].T  # unit z in the camera: t is the z-depth
-        origins = np.broadcast_to(np.asarray(c2w_cv)[:3, 3], dirs.shape)
-        rays = np.concatenate([origins, dirs], -1).astype(np.float32)
+        origins, dirs = pixel_rays(np.asarray(c2w_cv, np.float64), np.asarray(K, np.float64), width, height)
+        rays = np.concatenate([origins, dirs], -1).astype(np.float32)  # t_hit is the z-depth
         t = self._scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().reshape(height, width)
         return np.where(np.isfinite(t), t, 0.0).astype(np.float64)
 

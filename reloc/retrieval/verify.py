@@ -21,7 +21,7 @@ import numpy as np
 from PIL import Image
 from rich.progress import track
 
-from reloc.pose.features import CachingMatcher, Matcher, make_matcher
+from reloc.pose.features import Features, Matcher, make_matcher
 from splatmap.mapdata import load_map
 from splatmap.submap import load_submap
 
@@ -69,12 +69,13 @@ def verify_candidates(
     new order; `verify_ms` is the query's verification time."""
     if cfg.top_k == 0:
         return results
-    matcher = matcher or CachingMatcher(make_matcher(cfg.matcher))
+    matcher = matcher or make_matcher(cfg.matcher)
     images = {
         (entry.name, kf.name): kf.image_path
         for entry in load_map(map_root)
         for kf in load_submap(entry.path, check_images=False).keyframes
     }
+    keyframe_features: dict[tuple[str, str], Features] = {}  # queries of one place retrieve the same keyframes
     out = []
     for r in track(results, description="verifying candidates"):
         start = time.perf_counter()
@@ -88,7 +89,10 @@ def verify_candidates(
             for frame in frames[: cfg.frames]:
                 if (c["submap"], frame) not in images:
                     raise KeyError(f"{map_root}: no keyframe {frame!r} in {c['submap']} (retrieved for {r['query']})")
-                ref = matcher.extract(_read(images[(c["submap"], frame)], cfg.max_side))
+                key = (c["submap"], frame)
+                if key not in keyframe_features:
+                    keyframe_features[key] = matcher.extract(_read(images[key], cfg.max_side))
+                ref = keyframe_features[key]
                 pairs = matcher.match(query, ref)
                 n = epipolar_inliers(query.keypoints[pairs[:, 0]], ref.keypoints[pairs[:, 1]], cfg.ransac_px)
                 if n > best:
