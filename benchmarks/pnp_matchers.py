@@ -28,20 +28,14 @@ from splatmap.mapdata import load_map
 from splatmap.submap import load_submap
 
 
-def _matcher_kwargs(name: str, device: str) -> dict:
-    """SIFT runs on the host (OpenCV) and needs the octaves of a 2x image on small renders; the
-    learned matchers run on `device`."""
-    return {"upscale": 2.0} if name == "sift" else {"device": device}
-
-
 def _reference(kf) -> Reference:
     image = np.asarray(Image.open(kf.image_path).convert("RGB"))
     return Reference(image, kf.intrinsics.K(), c2w_cv_from_gl(kf.c2w_gl), np.load(kf.gt_depth_path))
 
 
 def evaluate(world: Path, name: str, device: str = "cpu") -> dict:
-    kwargs = _matcher_kwargs(name, device)
-    matcher = make_matcher(name, **kwargs)
+    # SIFT needs the octaves of a 2x image on small renders.
+    matcher = make_matcher(name, device, **({"upscale": 2.0} if name == "sift" else {}))
     t_err, r_err, inliers, ms = [], [], [], []
     folders = [world] if (world / "transforms.json").is_file() else [e.path for e in load_map(world)]
     for folder in folders:
@@ -67,7 +61,7 @@ def evaluate(world: Path, name: str, device: str = "cpu") -> dict:
         "recall_0.25m_2deg": float(np.mean((t < 0.25) & (r < 2))),
         "median_inliers": statistics.median(inliers),
         "ms_median": statistics.median(ms),
-        "device": kwargs.get("device", "cpu"),
+        "device": "cpu" if name == "sift" else device,
     }
 
 

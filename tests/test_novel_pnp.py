@@ -10,12 +10,19 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from reloc.eval.ideal_map import IDEAL, IdealSubmaps
 from reloc.eval.localize import EvalConfig, evaluate
 from reloc.eval.report import summarise
 from reloc.pose.features import Features
-from reloc.pose.novel_pnp import NovelPnPConfig, NovelReferences, below_horizon, sample_reference_poses
+from reloc.pose.novel_pnp import (
+    NovelPnPConfig,
+    NovelReferences,
+    below_horizon,
+    nearest_by_dot,
+    sample_reference_poses,
+)
 from reloc.pose.pnp import PnPConfig
 from reloc.world.config import world_config
 from reloc.world.generate import build_terrain, world_rngs
@@ -103,6 +110,18 @@ def test_views_are_voted_for_by_their_descriptors():
     views, votes = refs.vote(query, 3)
     assert views.tolist() == [2, 0] and votes.tolist() == [12, 5]  # a view without votes is not matched
     assert refs.vote(query, 1)[0].tolist() == [2]
+
+
+def test_nearest_by_dot_in_blocks_is_the_dense_argmax():
+    rng = np.random.default_rng(3)
+    database = rng.normal(size=(1000, 8)).astype(np.float32)
+    database[500] = database[20]  # a tie: the first row wins, as in a dense argmax
+    queries = np.concatenate([rng.normal(size=(40, 8)), 5 * database[20:21]]).astype(np.float32)
+    dense = np.argmax(queries @ database.T, axis=1)
+    for block in (41, 41 * 7, 1 << 25):  # one database row per block, blocks across the tie, all at once
+        got = nearest_by_dot(torch.from_numpy(queries), torch.from_numpy(database), max_elements=block)
+        assert got.tolist() == dense.tolist()
+    assert dense[-1] == 20
 
 
 def test_saved_references_come_back_for_their_key_only(tmp_path):

@@ -282,9 +282,10 @@ def evaluate(
     variants = variants or submaps.variants
     results_path = out / "results.jsonl"
     # Candidates per (variant, method, query), done or made now: a method with a prior method (a
-    # refined one) starts from that method's.
+    # refined one) starts from that method's. Each method runs on every variant before the next
+    # starts, so an evaluation cut short still compares the variants.
     done = {(r["variant"], r["method"], r["query"]): r["candidates"] for r in _records(results_path)}
-    todo = [(v, m, q) for v in variants for m in cfg.methods for q in queries if (v, m, q) not in done]
+    todo = [(v, m, q) for m in cfg.methods for v in variants for q in queries if (v, m, q) not in done]
     with open(results_path, "a") as sink, Progress() as bar:
         task = bar.add_task("relocalizing", total=len(todo))
         for variant, method, qname in todo:

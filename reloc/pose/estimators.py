@@ -50,7 +50,10 @@ class EstimatorContext:
 
     def matcher(self) -> Matcher:
         if self._matcher is None:
-            self._matcher = CachingMatcher(make_matcher(self.settings.pnp.matcher, **self.settings.pnp.matcher_kwargs))
+            s = self.settings
+            # The evaluation's device unless the matcher's own settings name one.
+            kwargs = {"device": s.device, **s.pnp.matcher_kwargs}
+            self._matcher = CachingMatcher(make_matcher(s.pnp.matcher, **kwargs))
         return self._matcher
 
 
@@ -156,7 +159,7 @@ class NovelPnPEstimator:
         refs = self.prepare(candidate.submap)
         t1 = time.perf_counter()
         s = self.ctx.settings
-        result = estimate_pose_novel(query.image, query.K, refs, self.ctx.matcher(), s.novel_pnp, s.pnp)
+        result = estimate_pose_novel(query.image, query.K, refs, self.ctx.matcher(), s.novel_pnp, s.pnp, s.device)
         return replace(result, timings={"references": _ms(t0, t1), "pnp": _ms(t1, time.perf_counter())})
 
 

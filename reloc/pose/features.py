@@ -210,14 +210,15 @@ class CachingMatcher:
 
 
 MATCHERS: dict[str, Callable[..., Matcher]] = {
-    "aliked-lightglue": lambda **kw: LightGlueMatcher("aliked", **kw),
-    "disk-lightglue": lambda **kw: LightGlueMatcher("disk", **kw),
-    "sift": SiftMatcher,
+    "aliked-lightglue": lambda device="cpu", **kw: LightGlueMatcher("aliked", device=device, **kw),
+    "disk-lightglue": lambda device="cpu", **kw: LightGlueMatcher("disk", device=device, **kw),
+    "sift": lambda device="cpu", **kw: SiftMatcher(**kw),  # OpenCV: on the host whatever the device
 }
 
 
-def make_matcher(name: str, **kwargs) -> Matcher:
-    """The matcher registered as `name` (see `MATCHERS`), built with `kwargs`."""
+def make_matcher(name: str, device: str = "cpu", **kwargs) -> Matcher:
+    """The matcher registered as `name` (see `MATCHERS`), built with `kwargs`; the learned ones
+    extract and match on torch `device`, SIFT always on the host."""
     try:
         factory = MATCHERS[name]
     except KeyError:
@@ -225,4 +226,4 @@ def make_matcher(name: str, **kwargs) -> Matcher:
             f"unknown matcher {name!r}; available: {sorted(MATCHERS)} (SuperPoint + SuperGlue "
             f"is not bundled: its weights are not in any package)"
         ) from None
-    return factory(**kwargs)
+    return factory(device=device, **kwargs)

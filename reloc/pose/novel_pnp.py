@@ -33,6 +33,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 from rich.progress import track
 
 from splatmap.camera import c2w_cv_from_gl
@@ -212,6 +213,23 @@ def below_horizon(c2w_cv: np.ndarray, K: np.ndarray, width: int, height: int, up
     return ((rays @ c2w_cv[:3, :3].T) @ up < 0).reshape(height, width)
 
 
+def nearest_by_dot(queries: torch.Tensor, database: torch.Tensor, max_elements: int = 1 << 25) -> np.ndarray:
+    """`[Q]` int64: for each row of `queries [Q, C]`, the row of `database [D, C]` with the largest
+    dot product, computed on `database`'s device in blocks of at most `max_elements` products (an
+    s3li submap's views hold ~10^6 descriptors: the whole `[Q, D]` product would take ~10 GB)."""
+    q = queries.to(database.device, database.dtype)
+    step = max(1, max_elements // max(len(q), 1))
+    best = torch.full((len(q),), -torch.inf, device=database.device, dtype=database.dtype)
+    index = torch.zeros(len(q), dtype=torch.int64, device=database.device)
+    with torch.inference_mode():
+        for start in range(0, len(database), step):
+            value, arg = (q @ database[start : start + step].T).max(dim=1)
+            better = value > best  # strict: ties keep the first, as a dense argmax does
+            best = torch.where(better, value, best)
+            index = torch.where(better, arg + start, index)
+    return index.cpu().numpy()
+
+
 @dataclass
 class NovelReferences:
     """A submap's reference views: `images [V, H, W, 3]` uint8, `depths [V, H, W]` (0 = untrusted),
@@ -230,13 +248,17 @@ class NovelReferences:
         descs = [f.descriptors for f in self.features]
         self.descriptors = np.concatenate(descs) if descs else np.zeros((0, 1), np.float32)
         self.owner = np.repeat(np.arange(len(descs)), [len(d) for d in descs])
+        self._on_device: torch.Tensor | None = None  # `descriptors` where the votes are counted
 
-    def vote(self, query: Features, count: int) -> tuple[np.ndarray, np.ndarray]:
+    def vote(self, query: Features, count: int, device: str = "cpu") -> tuple[np.ndarray, np.ndarray]:
         """`(views [<= count], votes)`: the views holding the nearest reference descriptor of most
-        query descriptors (descriptors are unit vectors: nearest = largest dot product)."""
+        query descriptors (descriptors are unit vectors: nearest = largest dot product), found on
+        torch `device` (`nearest_by_dot`)."""
         if not len(query.descriptors) or not len(self.descriptors):
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        nearest = np.argmax(query.descriptors @ self.descriptors.T, axis=1)
+        if self._on_device is None or self._on_device.device != torch.device(device):
+            self._on_device = torch.from_numpy(np.ascontiguousarray(self.descriptors, np.float32)).to(device)
+        nearest = nearest_by_dot(torch.from_numpy(query.descriptors.astype(np.float32)), self._on_device)
         votes = np.bincount(self.owner[nearest], minlength=len(self.features))
         views = np.argsort(-votes, kind="stable")[:count]
         views = views[votes[views] > 0]
@@ -339,15 +361,17 @@ def estimate_pose_novel(
     matcher: Matcher,
     cfg: NovelPnPConfig = NovelPnPConfig(),
     pnp: PnPConfig = PnPConfig(),
+    device: str = "cpu",
 ) -> PoseResult:
     """The query's camera-to-submap pose: RANSAC PnP (`pnp`'s settings) against each of the
-    `cfg.views_matched` reference views its features vote for, the one with most inliers kept (a
-    view from elsewhere would only add outliers to a pooled solve). Diagnostics: the kept solve's,
-    plus `views` (indices into `refs`), their `votes` and `inliers_per_view`."""
+    `cfg.views_matched` reference views its features vote for (on torch `device`), the one with
+    most inliers kept (a view from elsewhere would only add outliers to a pooled solve).
+    Diagnostics: the kept solve's, plus `views` (indices into `refs`), their `votes` and
+    `inliers_per_view`."""
     if not len(refs.features):
         return PoseResult.failed("no reference view of this submap covers its rays below the horizon", views=[])
     query = matcher.extract(query_image)
-    views, votes = refs.vote(query, cfg.views_matched)
+    views, votes = refs.vote(query, cfg.views_matched, device)
     if not len(views):
         return PoseResult.failed("no query feature to vote with", views=[])
     results = [
