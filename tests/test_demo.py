@@ -39,13 +39,23 @@ def test_pick_submaps_and_eval_subset(tmp_path):
         {"name": "d", "relevant_submaps": []},
     ]
     queries.write_text(json.dumps({"frame": "world", "queries": rows}))
-    assert pick_submaps(queries) == ["s1"]  # 2 votes each: the tie goes to the first name
-    assert pick_submaps(queries, 2) == ["s1", "s2"]
+    assert pick_submaps(queries, 1) == ["s1"]  # 2 votes each: the tie goes to the first name
+    assert pick_submaps(queries) == ["s1", "s2"]
+    assert pick_submaps(queries, 3) == ["s1", "s2"]  # no third submap has a query
     assert write_eval_queries(queries, ["s2"], tmp_path / "subset.json") == 2
     subset = json.loads((tmp_path / "subset.json").read_text())
     assert [q["name"] for q in subset["queries"]] == ["b", "c"] and subset["frame"] == "world"
     with pytest.raises(StageError, match="no query lists any of"):
         write_eval_queries(queries, ["s3"], tmp_path / "none.json")
+
+
+def test_the_second_submap_is_the_first_ones_neighbour(tmp_path):
+    queries = tmp_path / "queries.json"
+    route = [["s1"]] * 3 + [["s1", "s2"]] + [["s3"]] * 3 + [["s4"]]  # s3 overlaps more queries than s2
+    rows = [{"name": str(i), "relevant_submaps": r} for i, r in enumerate(route)]
+    queries.write_text(json.dumps({"frame": "world", "queries": rows}))
+    assert pick_submaps(queries) == ["s1", "s2"]  # s2 shares a query with s1, s3 none
+    assert pick_submaps(queries, 4) == ["s1", "s2", "s3", "s4"]  # then by relevance alone
 
 
 def test_unknown_method_fails_before_any_stage(tmp_path):

@@ -28,6 +28,7 @@ import copy
 import json
 import sys
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -97,7 +98,8 @@ class DemoCommand:
     preset: str = "small"
     """The reloc-synth preset generated when --world is not given."""
     submaps: list[str] | None = None
-    """Submaps to train and localize against (default: the one most queries overlap)."""
+    """Submaps to train and localize against (default: the one most queries overlap and its
+    neighbour sharing the most queries with it, `pick_submaps`)."""
     methods: list[str] = field(default_factory=lambda: ["regsplatfacto-photo", "regsplatfacto"])
     """ns-train methods to train and compare."""
     profile: ProfileName = "cpu"
@@ -169,15 +171,25 @@ def eval_config(cmd: DemoCommand, device: str) -> EvalConfig:
     )
 
 
-def pick_submaps(queries_file: Path, count: int = 1) -> list[str]:
-    """The `count` submaps relevant to the most queries (ties: the first by name)."""
-    votes: dict[str, int] = {}
-    for q in json.loads(queries_file.read_text())["queries"]:
-        for s in q.get("relevant_submaps", []):
-            votes[s] = votes.get(s, 0) + 1
-    if not votes:
+def pick_submaps(queries_file: Path, count: int = 2) -> list[str]:
+    """`count` submaps to train: the one relevant to the most queries, then in turn the one that
+    most queries relevant to those already picked also overlap (their neighbour along the route: a
+    query near a seam is localized against either side, so training one side alone loses the
+    queries that see more of the other). Without such a neighbour, the next most relevant one.
+    Ties: the first by name."""
+    relevant = [q.get("relevant_submaps", []) for q in json.loads(queries_file.read_text())["queries"]]
+    if not any(relevant):
         raise StageError(f"{queries_file}: no query overlaps any submap, so there is nothing to localize")
-    return sorted(votes, key=lambda s: (-votes[s], s))[:count]
+    picked: list[str] = []
+    while len(picked) < count:
+        near = [r for r in relevant if set(r) & set(picked)]
+        votes = Counter(s for r in near for s in r if s not in picked) or Counter(
+            s for r in relevant for s in r if s not in picked
+        )
+        if not votes:
+            break
+        picked.append(min(votes, key=lambda s: (-votes[s], s)))
+    return picked
 
 
 def write_eval_queries(queries_file: Path, submaps: list[str], out: Path) -> int:
