@@ -49,17 +49,26 @@ class GlobalDescriptor(ABC):
         return out
 
 
+def read_rgb(path: Path, size: tuple[int, int] | None = None, max_side: int = 0) -> np.ndarray:
+    """uint8 `[H, W, 3]`: the file read as RGB, resized bilinearly (antialiased when shrinking, as
+    torchvision's Resize on PIL images) to `size = (H, W)`, or shrunk to a longest side of
+    `max_side` when larger; an unreadable file is named in the error."""
+    try:
+        with Image.open(path) as img:
+            img = img.convert("RGB")
+            if size is not None:
+                img = img.resize((size[1], size[0]), Image.BILINEAR)
+            elif max_side and max(img.size) > max_side:
+                scale = max_side / max(img.size)
+                img = img.resize((round(img.width * scale), round(img.height * scale)), Image.BILINEAR)
+            return np.array(img)
+    except (OSError, ValueError) as err:
+        raise ValueError(f"image {path} cannot be read ({err})") from err
+
+
 def load_images(paths: Sequence[Path], size: tuple[int, int]) -> np.ndarray:
-    """uint8 [B, H, W, 3]: each file read as RGB and resized bilinearly (antialiased when
-    shrinking, as torchvision's Resize on PIL images) to size = (H, W)."""
-    images = []
-    for path in paths:
-        try:
-            with Image.open(path) as img:
-                images.append(np.array(img.convert("RGB").resize((size[1], size[0]), Image.BILINEAR)))
-        except (OSError, ValueError) as err:
-            raise ValueError(f"image {path} cannot be read ({err})") from err
-    return np.stack(images)
+    """uint8 [B, H, W, 3]: each file as `read_rgb` gives it at size = (H, W)."""
+    return np.stack([read_rgb(path, size) for path in paths])
 
 
 def to_tensor(images: np.ndarray, mean: Sequence[float], std: Sequence[float], device: str) -> torch.Tensor:

@@ -18,10 +18,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from PIL import Image
 from rich.progress import track
 
 from reloc.pose.features import Features, Matcher, make_matcher
+from reloc.retrieval.descriptors import read_rgb
 from splatmap.mapdata import load_map
 from splatmap.submap import load_submap
 
@@ -79,7 +79,7 @@ def verify_candidates(
     out = []
     for r in track(results, description="verifying candidates"):
         start = time.perf_counter()
-        query = matcher.extract(_read(Path(r["image"]), cfg.max_side))
+        query = matcher.extract(read_rgb(Path(r["image"]), max_side=cfg.max_side))
         head = [dict(c) for c in r["candidates"][: cfg.top_k]]
         for c in head:
             frames = [c["best_frame"]] + [
@@ -91,7 +91,7 @@ def verify_candidates(
                     raise KeyError(f"{map_root}: no keyframe {frame!r} in {c['submap']} (retrieved for {r['query']})")
                 key = (c["submap"], frame)
                 if key not in keyframe_features:
-                    keyframe_features[key] = matcher.extract(_read(images[key], cfg.max_side))
+                    keyframe_features[key] = matcher.extract(read_rgb(images[key], max_side=cfg.max_side))
                 ref = keyframe_features[key]
                 pairs = matcher.match(query, ref)
                 n = epipolar_inliers(query.keypoints[pairs[:, 0]], ref.keypoints[pairs[:, 1]], cfg.ransac_px)
@@ -111,15 +111,3 @@ def verify_candidates(
             }
         )
     return out
-
-
-def _read(path: Path, max_side: int = 0) -> np.ndarray:
-    try:
-        with Image.open(path) as img:
-            img = img.convert("RGB")
-            if max_side and max(img.size) > max_side:
-                scale = max_side / max(img.size)
-                img = img.resize((round(img.width * scale), round(img.height * scale)), Image.BILINEAR)
-            return np.asarray(img)
-    except (OSError, ValueError) as err:
-        raise ValueError(f"image {path} cannot be read ({err})") from err
