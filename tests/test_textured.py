@@ -51,6 +51,16 @@ def test_a_linear_plane_textures_a_novel_view_exactly():
     np.testing.assert_allclose(colour.numpy()[interior], image[interior], atol=2e-5)
     inside = (ku >= 0) & (ku < W) & (kv >= 0) & (kv < H)
     np.testing.assert_array_equal(seen.numpy(), inside)
+    # A view from farther back sees the keyframe's border: within half a pixel of it the nearest
+    # pixel stands in for the missing neighbour (a dark seam otherwise), off by at most half a
+    # keyframe pixel's change of colour (0.03 per metre, 10 / F metres a pixel).
+    image, depth, c2w = view_of_plane(np.array([0.6, -0.4, -3.0]), 10.0)
+    colour, seen = texture(torch.tensor(depth, dtype=torch.float32), K, c2w, *keyframe_tensors([keyframe]))
+    ku = (0.6 + (u - K[0, 2]) / F * 13.0) * F / 10.0 + K[0, 2]
+    kv = (-0.4 + (v - K[1, 2]) / F * 13.0) * F / 10.0 + K[1, 2]
+    border = seen.numpy() & ~((ku > 0.5) & (ku < W - 0.5) & (kv > 0.5) & (kv < H - 0.5))
+    assert border.sum() > 20
+    np.testing.assert_allclose(colour.numpy()[border], image[border], atol=0.5 * 0.03 * 10.0 / F + 1e-5)
 
 
 def test_a_surface_hidden_from_a_keyframe_takes_none_of_its_colour():

@@ -44,7 +44,7 @@ from .features import Features, Matcher
 from .pnp import PnPConfig, Reference, solve_pooled
 from .textured import TextureConfig, textured
 
-FORMAT = 1
+FORMAT = 2
 """Version of the saved references; a saved file of another version is rebuilt."""
 
 

@@ -235,7 +235,11 @@ def texture(
     for j in range(J):
         if weight[j].max() < 1e-4:
             continue
-        sampled = F.grid_sample(images[j : j + 1], grids[j], mode="bilinear", align_corners=False)[0, :, 0].T
+        # Border padding: within half a pixel of the image's edge, the edge pixel (zeros would
+        # darken a seam along every keyframe's border, which the matcher takes for an edge).
+        sampled = F.grid_sample(
+            images[j : j + 1], grids[j], mode="bilinear", padding_mode="border", align_corners=False
+        )[0, :, 0].T
         colour += weight[j, :, None] * sampled
     colour /= weight.sum(0).clamp_min(1e-12)[:, None]
     full = torch.zeros(h * w, 3, dtype=torch.float32, device=dev)
