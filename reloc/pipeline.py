@@ -30,6 +30,7 @@ from reloc.mvs.views import ViewSelectionConfig
 from reloc.pose.sixdgs import SixDGSConfig
 from reloc.pose.sixdgs_train import TrainConfig
 from reloc.presets import Schedule
+from reloc.retrieval.adapt import AdaptConfig
 from reloc.retrieval.descriptors import DEFAULT_DESCRIPTOR, DescriptorName
 from reloc.retrieval.index import IndexConfig
 from reloc.retrieval.verify import VerifyConfig
@@ -318,16 +319,40 @@ class IndexStage:
     """Keyframes per descriptor batch."""
     device: str = "cpu"
     """Torch device for the learned descriptors."""
+    adapt: bool = False
+    """Index with effnet_salad, its head first trained on this map's keyframes (`reloc.retrieval.adapt`)
+    and saved in the index folder (head.pt); --descriptor must be left at its default or be effnet_salad."""
+    adaptation: AdaptConfig = field(default_factory=AdaptConfig)
+    """How --adapt mines the map and trains the head."""
 
 
 def index(cfg: IndexStage) -> tuple[Path, dict]:
-    """Describe and index the map's keyframes; returns (the index folder written, its meta)."""
+    """Describe and index the map's keyframes (with --adapt, by a head adapted to them first);
+    returns (the index folder written, its meta)."""
+    from reloc.retrieval.adapt import HEAD_FILE, adapt_head, check_head_map, save_head
     from reloc.retrieval.descriptors import make_descriptor
     from reloc.retrieval.mapindex import default_index_dir, index_map
 
     fresh_random_state()
-    out = cfg.out or default_index_dir(cfg.map, cfg.descriptor)
-    built = index_map(cfg.map, make_descriptor(cfg.descriptor, cfg.weights, cfg.device), cfg.index, cfg.batch_size)
+    name, weights = cfg.descriptor, cfg.weights
+    if cfg.adapt:
+        if cfg.descriptor not in (DEFAULT_DESCRIPTOR, "effnet_salad") or cfg.weights is not None:
+            raise ValueError(
+                f"--adapt trains effnet_salad's head; it takes no --descriptor {cfg.descriptor} or --weights"
+            )
+        name = "effnet_salad"
+    out = cfg.out or default_index_dir(cfg.map, name)
+    adaptation = None
+    if cfg.adapt:
+        head, adaptation = adapt_head(cfg.map, cfg.adaptation, cfg.device)
+        weights = out / HEAD_FILE
+        save_head(head, adaptation, cfg.adaptation, weights)
+    descriptor = make_descriptor(name, weights, cfg.device)
+    if name == "effnet_salad":
+        check_head_map(descriptor.report, descriptor.weights, cfg.map)
+    built = index_map(cfg.map, descriptor, cfg.index, cfg.batch_size)
+    if adaptation is not None:
+        built.meta["adaptation"] = adaptation
     built.save(out)
     return out, built.meta
 
@@ -363,6 +388,7 @@ class RetrieveStage:
 def retrieve(cfg: RetrieveStage) -> dict:
     """Retrieve every query; returns what it writes to `cfg.out` (the recall summary, the settings,
     and the per-query candidates under "queries")."""
+    from reloc.retrieval.adapt import HEAD_FILE
     from reloc.retrieval.descriptors import make_descriptor
     from reloc.retrieval.index import FrameIndex
     from reloc.retrieval.mapindex import default_index_dir
@@ -376,7 +402,10 @@ def retrieve(cfg: RetrieveStage) -> dict:
     folder = cfg.index or default_index_dir(cfg.map, cfg.descriptor)
     frames = FrameIndex.load(folder)
     queries = load_queries(cfg.map, cfg.queries, submaps=load_map(cfg.map))
-    descriptor = make_descriptor(frames.meta["descriptor"], cfg.weights, cfg.device)
+    weights = cfg.weights
+    if weights is None and (folder / HEAD_FILE).is_file():  # an adapted descriptor's head lives with its index
+        weights = folder / HEAD_FILE
+    descriptor = make_descriptor(frames.meta["descriptor"], weights, cfg.device)
     results = retrieve_queries(frames, descriptor, queries, cfg.top_frames, cfg.top_submaps)
     verified = {}
     if cfg.verify.top_k > 0:

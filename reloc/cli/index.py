@@ -20,6 +20,14 @@ def show(out: Path, meta: dict, console: Console) -> None:
         f"{meta['image_size'][1]}x{meta['image_size'][0]} px), {meta['index']['kind']} index, "
         f"{meta['build_seconds']:.1f} s → {out}"
     )
+    if "adaptation" in meta:
+        a = meta["adaptation"]
+        console.print(
+            f"head adapted on {a['keyframes']} keyframes ({a['positive_pairs']} covisible pairs, "
+            f"{a['negative_pairs']} negative pairs): loss {a['losses'][0]:.3f} → {a['losses'][-1]:.3f}, "
+            f"mining {a['seconds']['mining']:.1f} s, features {a['seconds']['features']:.1f} s, "
+            f"training {a['seconds']['training']:.1f} s"
+        )
 
 
 def main() -> None:

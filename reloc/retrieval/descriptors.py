@@ -1,11 +1,12 @@
 """Global image descriptors selectable by name: one unit vector per image, compared by inner
 product (= cosine). Every descriptor resizes images to its own fixed (height, width) first.
 
-| name         | what                                                        | dim  | weights                       |
-|--------------|-------------------------------------------------------------|------|-------------------------------|
-| `salad`      | DINOv2 ViT-B/14 + SALAD at 322×322 (the paper's retrieval)   | 8448 | `dino_salad.ckpt`, user-given |
-| `effnet_gem` | EfficientNet-Lite0 (ImageNet) features, GeM-pooled           | 1280 | shipped in a pip package      |
-| `gist`       | Gabor-energy grid (GIST), weights-free                       | 512  | none                          |
+| name           | what                                                      | dim  | weights                        |
+|----------------|-----------------------------------------------------------|------|--------------------------------|
+| `salad`        | DINOv2 ViT-B/14 + SALAD at 322×322 (the paper's retrieval) | 8448 | `dino_salad.ckpt`, user-given  |
+| `effnet_gem`   | EfficientNet-Lite0 (ImageNet) features, GeM-pooled         | 1280 | shipped in a pip package       |
+| `effnet_salad` | those features + a SALAD head adapted to the map           | 576  | `reloc-index --adapt` trains it |
+| `gist`         | Gabor-energy grid (GIST), weights-free                     | 512  | none                           |
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import torch
 from PIL import Image
 from rich.progress import Progress
 
-DescriptorName = Literal["salad", "effnet_gem", "gist"]
+DescriptorName = Literal["salad", "effnet_gem", "effnet_salad", "gist"]
 DEFAULT_DESCRIPTOR: DescriptorName = "effnet_gem"
 
 
@@ -89,6 +90,12 @@ def _effnet_gem(weights: Path | None, device: str) -> GlobalDescriptor:
     return EffNetGeM(weights, device)
 
 
+def _effnet_salad(weights: Path | None, device: str) -> GlobalDescriptor:
+    from reloc.retrieval.adapt import EffNetSalad
+
+    return EffNetSalad(weights, device)
+
+
 def _gist(weights: Path | None, device: str) -> GlobalDescriptor:
     from reloc.retrieval.gist import Gist
 
@@ -101,6 +108,7 @@ def _gist(weights: Path | None, device: str) -> GlobalDescriptor:
 DESCRIPTORS: dict[DescriptorName, Callable[[Path | None, str], GlobalDescriptor]] = {
     "salad": _salad,
     "effnet_gem": _effnet_gem,
+    "effnet_salad": _effnet_salad,
     "gist": _gist,
 }
 
