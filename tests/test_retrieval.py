@@ -21,6 +21,7 @@ from reloc.retrieval.descriptors import DEFAULT_DESCRIPTOR, DESCRIPTORS, Descrip
 from reloc.retrieval.effnet_gem import LITE_MEAN, LITE_STD
 from reloc.retrieval.index import FrameId, FrameIndex, IndexConfig, IndexFormatError, collapse_to_submaps
 from reloc.retrieval.mapindex import map_keyframes
+from reloc.retrieval.recall import separation_auc, summarise
 from reloc.retrieval.salad import Salad, SaladConfig, SaladHead, ViTConfig, assignment, log_sinkhorn
 from reloc.retrieval.salad_descriptor import SALAD_ENV, load_salad
 from reloc.retrieval.weights import MissingWeightsError, WeightsFormatError, find_weights, load_into, read_state_dict
@@ -322,3 +323,33 @@ def test_default_descriptor_beats_chance_on_tiny(tiny_world):
     hits = [index.candidates(d[i], 20, 3)[0][0].submap == ids[i].submap for i in range(1, len(ids), 2)]
     chance = 1 / len({i.submap for i in ids})
     assert len(hits) == 12 and np.mean(hits) >= 0.75 > 2 * chance  # measured: 11 of 12
+
+
+def test_recall_summary_on_hand_made_results():
+    def result(relevant, ranks_submaps, score, revisit="repeat"):
+        cands = [{"rank": i + 1, "submap": s, "score": score - 0.01 * i} for i, s in enumerate(ranks_submaps)]
+        first = next((c["rank"] for c in cands if c["submap"] in relevant), None)
+        return {
+            "relevant_submaps": relevant,
+            "candidates": cands,
+            "first_relevant_rank": first,
+            "revisit": revisit,
+            "ms": 1.0,
+        }
+
+    results = [
+        result(["a"], ["a", "b"], 0.9),
+        result(["a"], ["b", "c", "d", "e", "a"], 0.7, "reverse"),
+        result(["b"], ["c", "d", "e", "f", "g"], 0.5, "reverse"),
+        result([], ["a"], 0.8),  # hard negatives: one between the positives' scores, one below all
+        result([], ["b"], 0.4),
+    ]
+    s = summarise(results, submaps=10)
+    assert s["recall@1"] == pytest.approx(1 / 3) and s["recall@5"] == pytest.approx(2 / 3)
+    assert s["chance_recall@1"] == pytest.approx(0.1) and s["chance_recall@5"] == pytest.approx(
+        0.5
+    )  # 1 - C(9,5)/C(10,5)
+    assert s["by_revisit"]["reverse"] == {"positives": 2, "recall@1": 0.0, "recall@5": 0.5}
+    # Positives 0.9, 0.7, 0.5 against negatives 0.8, 0.4: 4 of the 6 pairs ordered right.
+    assert s["hard_negative_auc"] == pytest.approx(4 / 6)
+    assert separation_auc([0.5], [0.5]) == 0.5 and separation_auc([1.0], []) is None

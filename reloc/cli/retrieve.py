@@ -32,6 +32,7 @@ def summary_table(summary: dict, title: str) -> Table:
             "mean top-1 score: positives / hard negatives",
             f"{score(summary['positives_top1_score'])} / {score(negatives['top1_score'])}",
         ),
+        ("ROC-AUC, positives against hard negatives by that score", fmt(summary.get("hard_negative_auc"))),
         ("ms per query (median)", f"{summary['ms_per_query']['median']:.1f}" if summary["ms_per_query"] else "n/a"),
     ]
     for row in rows:

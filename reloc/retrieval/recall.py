@@ -9,13 +9,23 @@ import numpy as np
 RECALL_NOTE = (
     "recall@K = share of queries with at least one relevant submap whose first K candidates include one. "
     "Queries with no relevant submap (hard negatives) are left out of recall's denominator and summarised "
-    "under hard_negatives (their top-1 score; lower is better, compare with positives_top1_score)."
+    "under hard_negatives (their top-1 score; lower is better, compare with positives_top1_score; "
+    "hard_negative_auc: the ROC-AUC of telling positives from hard negatives by that score)."
 )
 
 
 def chance_recall(relevant: int, submaps: int, k: int) -> float:
     """Recall@k of a uniformly random ranking of `submaps` submaps of which `relevant` are relevant."""
     return 1.0 - comb(submaps - relevant, k) / comb(submaps, k) if k < submaps else 1.0
+
+
+def separation_auc(positives: list[float], negatives: list[float]) -> float | None:
+    """ROC-AUC of telling positives from hard negatives by their top-1 score: the probability that
+    a random positive scores above a random negative (ties count half); None without both."""
+    if not positives or not negatives:
+        return None
+    p, n = np.asarray(positives)[:, None], np.asarray(negatives)[None, :]
+    return float(np.mean((p > n) + 0.5 * (p == n)))
 
 
 def stats(values: list[float]) -> dict:
@@ -56,6 +66,7 @@ def summarise(results: list[dict], submaps: int, ks: tuple[int, ...] = (1, 5)) -
             },
             "hard_negatives": {"count": len(negatives), "top1_score": stats(top1(negatives))},
             "positives_top1_score": stats(top1(positives)),
+            "hard_negative_auc": separation_auc(top1(positives), top1(negatives)),
             "ms_per_query": stats([r["ms"] for r in results]),
         }
     )
