@@ -109,7 +109,8 @@ class DemoCommand:
     sixdgs_steps: int | None = None
     """Training steps of each 6DGS module (default: the profile's)."""
     descriptor: DescriptorName = DEFAULT_DESCRIPTOR
-    """reloc-index's global descriptor (salad needs your dino_salad.ckpt)."""
+    """reloc-index's global descriptor (salad needs your dino_salad.ckpt; effnet_salad adapts its head to
+    the world first, `reloc-index --adapt`, with MVS priors for every submap)."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """Where training, MVS, descriptors and evaluation run (auto: CUDA when there is a GPU)."""
     top_k: int = 3
@@ -252,7 +253,11 @@ def run_demo(cmd: DemoCommand, console: Console) -> dict:
         raise StageError(f"--submaps {sorted(unknown)} are not in {world / 'map.json'} (it has {names})")
     console.print(f"training and localizing against {', '.join(submaps)}")
 
-    mvs_cfg = MVSStage(world, submaps=submaps, out=out / "mvs.json", planesweep=PlaneSweepConfig(device=device))
+    # The adapted descriptor mines every submap's keyframes by their MVS depth, not only the trained ones'.
+    adapt = cmd.descriptor == "effnet_salad"
+    mvs_cfg = MVSStage(
+        world, submaps=None if adapt else submaps, out=out / "mvs.json", planesweep=PlaneSweepConfig(device=device)
+    )
     stages.run("mvs", lambda: mvs_cli.show(mvs_cli.run_with_progress(mvs_cfg, console), console), done=mvs_cfg.out)
     runs = out / "runs"
     train_cfg = train_stage(cmd, world, submaps, runs, device)
@@ -271,7 +276,7 @@ def run_demo(cmd: DemoCommand, console: Console) -> dict:
     configs = trained_runs(train_cfg)
     recon_cfg = ReconStage(configs, out / "recon.json")
     stages.run("recon", lambda: console.print(recon_cli.table_i(recon(recon_cfg))), done=recon_cfg.out)
-    index_cfg = IndexStage(world, cmd.descriptor, out=out / "index", device=device)
+    index_cfg = IndexStage(world, cmd.descriptor, out=out / "index", device=device, adapt=adapt)
     stages.run("index", lambda: index_cli.show(*index(index_cfg), console), done=out / "index" / "index.faiss")
     retrieve_cfg = RetrieveStage(
         world, world / "queries.json", out / "retrieval.json", index=out / "index", device=device
