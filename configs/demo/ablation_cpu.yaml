@@ -5,6 +5,7 @@
 # retrieval and the pose evaluation of every variant (6DGS both modes, PnP). Everything else as `make demo`.
 out: outputs/ablation_cpu
 profile: cpu
+submaps: [submap_000]  # the best-covered one (the demo's default adds its neighbour)
 methods:
   - regsplatfacto-photo
   - regsplatfacto-lidar
