@@ -144,6 +144,11 @@ def test_saved_references_come_back_for_their_key_only(tmp_path):
     np.testing.assert_array_equal(back.features[2].keypoints, feats[2].keypoints)
     assert NovelReferences.load(tmp_path / "v.npz", {**key, "step": 301}) is None
     assert NovelReferences.load(tmp_path / "missing.npz", key) is None
+    assert [p.name for p in tmp_path.iterdir()] == ["v.npz"]  # no temporary file left
+    # A file cut short (a crash mid-write) is rebuilt, not an error.
+    data = (tmp_path / "v.npz").read_bytes()
+    (tmp_path / "cut.npz").write_bytes(data[: len(data) // 2])
+    assert NovelReferences.load(tmp_path / "cut.npz", key) is None
 
 
 def test_repeat_queries_land_on_the_ideal_map(small_world, tmp_path):

@@ -29,6 +29,8 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
+import zipfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -265,35 +267,47 @@ class NovelReferences:
         return views, votes[views]
 
     def save(self, path: Path, key: dict) -> None:
+        """Write to `path` atomically (a temporary file renamed into place), uncompressed: an
+        evaluation stopped mid-write leaves no partial file, and an `s3li` submap's views (~1.4 GB)
+        are written in seconds instead of compressed in minutes."""
         kp = [f.keypoints for f in self.features]
-        np.savez_compressed(
-            path,
-            key=json.dumps(key, sort_keys=True),
-            images=self.images,
-            depths=self.depths.astype(np.float32),
-            c2w_cv=self.c2w_cv,
-            K=self.K,
-            keypoints=np.concatenate(kp) if kp else np.zeros((0, 2)),
-            descriptors=self.descriptors,
-            counts=np.array([len(k) for k in kp], np.int64),
-            sampled=self.sampled,
-        )
+        tmp = path.with_name(path.name + ".part")
+        with open(tmp, "wb") as f:
+            np.savez(
+                f,
+                key=json.dumps(key, sort_keys=True),
+                images=self.images,
+                depths=self.depths.astype(np.float32),
+                c2w_cv=self.c2w_cv,
+                K=self.K,
+                keypoints=np.concatenate(kp) if kp else np.zeros((0, 2)),
+                descriptors=self.descriptors,
+                counts=np.array([len(k) for k in kp], np.int64),
+                sampled=self.sampled,
+            )
+        os.replace(tmp, path)
 
     @classmethod
     def load(cls, path: Path, key: dict) -> NovelReferences | None:
-        """The references saved at `path` for `key`, None when absent or made for another key."""
+        """The references saved at `path` for `key`; None when absent, made for another key, or
+        unreadable (a file cut short by a crash before saves were atomic): they are rebuilt."""
         if not path.is_file():
             return None
-        with np.load(path) as data:
-            if str(data["key"]) != json.dumps(key, sort_keys=True):
-                return None
-            split = np.cumsum(data["counts"])[:-1]
-            h, w = data["images"].shape[1:3]
-            features = [
-                Features(k, d, (w, h))
-                for k, d in zip(np.split(data["keypoints"], split), np.split(data["descriptors"], split), strict=True)
-            ]
-            return cls(data["images"], data["depths"], data["c2w_cv"], data["K"], features, int(data["sampled"]))
+        try:
+            with np.load(path) as data:
+                if str(data["key"]) != json.dumps(key, sort_keys=True):
+                    return None
+                split = np.cumsum(data["counts"])[:-1]
+                h, w = data["images"].shape[1:3]
+                features = [
+                    Features(k, d, (w, h))
+                    for k, d in zip(
+                        np.split(data["keypoints"], split), np.split(data["descriptors"], split), strict=True
+                    )
+                ]
+                return cls(data["images"], data["depths"], data["c2w_cv"], data["K"], features, int(data["sampled"]))
+        except (KeyError, ValueError, EOFError, OSError, zipfile.BadZipFile):
+            return None
 
 
 def build_references(
