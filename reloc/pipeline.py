@@ -348,7 +348,7 @@ def index(cfg: IndexStage) -> tuple[Path, dict]:
         weights = out / HEAD_FILE
         save_head(head, adaptation, cfg.adaptation, weights)
     descriptor = make_descriptor(name, weights, cfg.device)
-    if name == "effnet_salad":
+    if name == "effnet_salad" and not cfg.adapt:  # a head given with --weights: made for this map?
         check_head_map(descriptor.report, descriptor.weights, cfg.map)
     built = index_map(cfg.map, descriptor, cfg.index, cfg.batch_size)
     if adaptation is not None:

@@ -158,8 +158,7 @@ def train_head(features: torch.Tensor, supervision: Supervision, cfg: AdaptConfi
             neg = hardest[batch][negative[batch[:, None], hardest[batch]]]
             members = torch.unique(torch.cat([batch, pos, neg]))
             d = describe(head, features[members])
-            where = {int(m): k for k, m in enumerate(members)}
-            rows = torch.tensor([where[int(a)] for a in batch])
+            rows = torch.searchsorted(members, batch)  # `members` is sorted (unique)
             logits = d[rows] @ d.T / cfg.temperature
             is_pos = positive[batch[:, None], members[None]]
             is_neg = negative[batch[:, None], members[None]]
@@ -190,9 +189,9 @@ def adapt_head(map_root: Path, cfg: AdaptConfig = AdaptConfig(), device: str = "
     views = map_views(map_root, cfg.depth)
     supervision = Supervision.mine(views, cfg)
     mined = time.perf_counter()
-    paths = [
-        kf.image_path for entry in load_map(map_root) for kf in load_submap(entry.path, check_images=False).keyframes
-    ]
+    from reloc.retrieval.mapindex import map_keyframes  # imports FAISS: not at this module's import (pipeline's)
+
+    _, paths = map_keyframes(map_root)  # the order of `views`
     backbone = Backbone(cfg.image_size, device)
     with Progress() as progress:
         task = progress.add_task("backbone features", total=len(paths))
