@@ -34,6 +34,7 @@ from reloc.retrieval.adapt import AdaptConfig
 from reloc.retrieval.descriptors import DEFAULT_DESCRIPTOR, DescriptorName
 from reloc.retrieval.index import IndexConfig
 from reloc.retrieval.verify import VerifyConfig
+from reloc.retrieval.views import RevisitViewConfig
 from reloc.world.config import WorldConfig
 from splatmap.mapdata import load_map, load_queries
 from splatmap.submap import TRANSFORMS, SubmapFormatError
@@ -324,6 +325,12 @@ class IndexStage:
     and saved in the index folder (head.pt); --descriptor must be left at its default or be effnet_salad."""
     adaptation: AdaptConfig = field(default_factory=AdaptConfig)
     """How --adapt mines the map and trains the head."""
+    views: bool = False
+    """Also index views rendered from the map's keyframes and depth at poses a revisit could have
+    (other headings, reverse included; `reloc.retrieval.views`), saved in MAP/retrieval/views and
+    re-used; with --adapt the head trains on them too."""
+    views_config: RevisitViewConfig = field(default_factory=RevisitViewConfig)
+    """Where --views renders and how (`--views-config.depth gt` on generated worlds without MVS)."""
 
 
 def index(cfg: IndexStage) -> tuple[Path, dict]:
@@ -332,6 +339,7 @@ def index(cfg: IndexStage) -> tuple[Path, dict]:
     from reloc.retrieval.adapt import HEAD_FILE, adapt_head, check_head_map, save_head
     from reloc.retrieval.descriptors import make_descriptor
     from reloc.retrieval.mapindex import default_index_dir, index_map
+    from reloc.retrieval.views import map_revisit_views
 
     fresh_random_state()
     name, weights = cfg.descriptor, cfg.weights
@@ -342,15 +350,18 @@ def index(cfg: IndexStage) -> tuple[Path, dict]:
             )
         name = "effnet_salad"
     out = cfg.out or default_index_dir(cfg.map, name)
+    views = map_revisit_views(cfg.map, cfg.views_config, cfg.device) if cfg.views else None
     adaptation = None
     if cfg.adapt:
-        head, adaptation = adapt_head(cfg.map, cfg.adaptation, cfg.device)
+        head, adaptation = adapt_head(cfg.map, cfg.adaptation, cfg.device, views)
         weights = out / HEAD_FILE
         save_head(head, adaptation, cfg.adaptation, weights)
     descriptor = make_descriptor(name, weights, cfg.device)
     if name == "effnet_salad" and not cfg.adapt:  # a head given with --weights: made for this map?
         check_head_map(descriptor.report, descriptor.weights, cfg.map)
-    built = index_map(cfg.map, descriptor, cfg.index, cfg.batch_size)
+    built = index_map(cfg.map, descriptor, cfg.index, cfg.batch_size, views)
+    if views is not None:
+        built.meta["views_config"] = asdict(cfg.views_config)
     if adaptation is not None:
         built.meta["adaptation"] = adaptation
     built.save(out)

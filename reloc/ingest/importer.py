@@ -39,7 +39,7 @@ from reloc.ingest.recording import Event, Frame, Recording, TimeSpan, parse_span
 from reloc.ingest.submaps import SUBMAP_FRAME, SubmapConfig, submap_frame
 from reloc.ingest.trajectory import time_range_text
 from reloc.ingest.writer import MapWriter, SubmapBuilder, save_png
-from reloc.retrieval.mining import View, relevance
+from reloc.retrieval.mining import View, ViewStack, relevance
 from splatmap.camera import c2w_gl_from_cv, project_points
 from splatmap.mapdata import SubmapEntry
 
@@ -324,6 +324,7 @@ def query_recording(
     pending: deque[tuple[int, np.ndarray, np.ndarray]] = deque()  # (t_ns, c2w_cv, image)
     recent: deque[tuple[int, np.ndarray]] = deque()  # (t_ns, world points)
     records: list[dict] = []
+    stack = ViewStack(views)  # the keyframes stacked once for every query
     last_query = None
     images = StreamStats()
 
@@ -333,7 +334,7 @@ def query_recording(
         depth = lidar_depth(pts, c2w, K, w, h)
         if not depth.any():
             dropped.add(rec.lidar_stream, "queries: no LiDAR depth (kept, relevant to no submap)")
-        overlaps, covisible = relevance(View("", "", c2w, K, depth), views, qcfg.overlap)
+        overlaps, covisible = relevance(View("", "", c2w, K, depth), views, qcfg.overlap, stack)
         name = f"img{t_ns // 10**9}.{t_ns % 10**9:09d}"[:-3]
         save_png(root / "images" / f"{name}.png", image)
         records.append(

@@ -130,18 +130,35 @@ class TexturedSubmap:
     def keyframes_depth(self, c2w_cv: np.ndarray, K: np.ndarray, width: int, height: int) -> np.ndarray:
         """`[height, width]` z-depth at camera-to-submap `c2w_cv` from the keyframes' depths
         (`TextureConfig.geometry`): their meshes' first hits, 0 where the rays hit none."""
-        import open3d as o3d  # on first use: the GPU image has no open3d, and geometry="render" needs none
-
         if self._scene is None:
             _, depths, w2c, Ks = self.keyframes()
-            vertices, triangles = keyframe_mesh(
+            self._scene = KeyframeMesh(
                 depths[:, 0].cpu(), w2c.cpu(), Ks.cpu(), self.cfg.mesh_stride, self.cfg.mesh_max_step
             )
-            self._scene = o3d.t.geometry.RaycastingScene()
-            self._scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(triangles))
+        return self._scene.depth(c2w_cv, K, width, height)
+
+
+class KeyframeMesh:
+    """Keyframes' z-depth grids as one triangle mesh (`keyframe_mesh`; arguments as there), cast
+    from any view with open3d's RaycastingScene."""
+
+    def __init__(
+        self, depths: torch.Tensor, w2c: torch.Tensor, K: torch.Tensor, stride: int = 1, max_step: float = 0.1
+    ):
+        import open3d as o3d  # on first use: the GPU image has no open3d, and geometry="render" needs none
+
+        vertices, triangles = keyframe_mesh(depths, w2c, K, stride, max_step)
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(triangles))
+
+    def depth(self, c2w_cv: np.ndarray, K: np.ndarray, width: int, height: int) -> np.ndarray:
+        """`[height, width]` float64 z-depth of the mesh's first hits from camera-to-submap
+        `c2w_cv` (OpenCV axes, intrinsics `K`), 0 where a ray hits none."""
+        import open3d as o3d
+
         origins, dirs = pixel_rays(np.asarray(c2w_cv, np.float64), np.asarray(K, np.float64), width, height)
         rays = np.concatenate([origins, dirs], -1).astype(np.float32)  # t_hit is the z-depth
-        t = self._scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().reshape(height, width)
+        t = self.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().reshape(height, width)
         return np.where(np.isfinite(t), t, 0.0).astype(np.float64)
 
 

@@ -37,6 +37,7 @@ from reloc.retrieval.descriptors import GlobalDescriptor, load_images, to_tensor
 from reloc.retrieval.effnet_gem import LITE_MEAN, LITE_STD, EffNetGeM, gem
 from reloc.retrieval.mining import MiningConfig, View, covisible_pairs, map_views, seen_matrix
 from reloc.retrieval.salad import SaladConfig, SaladHead
+from reloc.retrieval.views import SubmapViews
 from splatmap.camera import c2w_cv_from_gl
 from splatmap.mapdata import load_map
 from splatmap.submap import load_submap
@@ -182,16 +183,23 @@ def _one_of(row: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
     return where[torch.randint(len(where), (), generator=gen)]
 
 
-def adapt_head(map_root: Path, cfg: AdaptConfig = AdaptConfig(), device: str = "cpu") -> tuple[SaladHead, dict]:
-    """Mine the map's keyframes, describe them with the frozen backbone and train the head on them;
-    returns the head and a report (pair counts, losses, seconds per stage, the map's identity)."""
+def adapt_head(
+    map_root: Path, cfg: AdaptConfig = AdaptConfig(), device: str = "cpu", rendered: list[SubmapViews] | None = None
+) -> tuple[SaladHead, dict]:
+    """Mine the map's keyframes (and the views `rendered` at revisit poses, `reloc.retrieval.views`),
+    describe them with the frozen backbone and train the head on them; returns the head and a
+    report (pair counts, losses, seconds per stage, the map's identity)."""
+    from reloc.retrieval.mapindex import map_keyframes, view_entries  # FAISS: not at this module's import
+
     start = time.perf_counter()
     views = map_views(map_root, cfg.depth)
+    _, paths = map_keyframes(map_root)  # the order of `views`
+    keyframes = len(views)
+    for sv in rendered or []:
+        views += sv.mining_views()
+    paths += view_entries(map_root, rendered or [])[1]
     supervision = Supervision.mine(views, cfg)
     mined = time.perf_counter()
-    from reloc.retrieval.mapindex import map_keyframes  # imports FAISS: not at this module's import (pipeline's)
-
-    _, paths = map_keyframes(map_root)  # the order of `views`
     backbone = Backbone(cfg.image_size, device)
     with Progress() as progress:
         task = progress.add_task("backbone features", total=len(paths))
@@ -205,7 +213,8 @@ def adapt_head(map_root: Path, cfg: AdaptConfig = AdaptConfig(), device: str = "
     report = {
         "map": str(Path(map_root).resolve()),
         "map_fingerprint": map_fingerprint(map_root),
-        "keyframes": len(views),
+        "keyframes": keyframes,
+        "views": len(views) - keyframes,
         "positive_pairs": int(supervision.positive.sum()),
         "negative_pairs": int(supervision.negative.sum()),
         "losses": [round(x, 4) for x in losses],

@@ -2,7 +2,8 @@
 collapse from retrieved frames to candidate submaps.
 
 On disk (default `MAP/retrieval/<descriptor>/`): `index.faiss` (faiss.write_index), `ids.json`
-(faiss id i → {submap, frame, image}), `meta.json` (descriptor settings, index settings, counts).
+(faiss id i → {submap, frame, image, keyframe}: keyframes, then any views rendered at revisit
+poses, `reloc.retrieval.views`), `meta.json` (descriptor settings, index settings, counts).
 FAISS is imported where an index is built, saved or read, so that the stages reading `IndexConfig`
 (every `reloc.pipeline` user: training on a GPU node too) do not need it.
 """
@@ -41,8 +42,16 @@ class IndexConfig:
 @dataclass(frozen=True)
 class FrameId:
     submap: str
-    frame: str  # the keyframe's name (image stem)
+    frame: str  # the keyframe's name (image stem), or a rendered view's (`reloc.retrieval.views`)
     image: str  # image path relative to the map folder
+    keyframe: str | None = None
+    """A rendered view's: the keyframe that sees most of its ground, which pose methods match
+    against when the view is retrieved; None for a keyframe."""
+
+    @property
+    def reference(self) -> str:
+        """The keyframe this entry stands for (itself, or a view's `keyframe`)."""
+        return self.keyframe or self.frame
 
 
 @dataclass(frozen=True)
@@ -50,8 +59,8 @@ class Candidate:
     rank: int  # 1-based, by score
     submap: str
     score: float  # the best inner product among the submap's retrieved frames
-    best_frame: str
-    frame_rank: int  # 1-based rank of that frame among all retrieved frames
+    best_frame: str  # the keyframe of its best entry (`FrameId.reference`)
+    frame_rank: int  # 1-based rank of that entry among all retrieved entries
 
 
 def build_faiss_index(descriptors: np.ndarray, config: IndexConfig) -> faiss.Index:
@@ -148,11 +157,15 @@ class FrameIndex:
             if len(found) >= top_submaps or k >= self.index.ntotal:
                 break
             k *= 4
-        frames = [
-            {"rank": r + 1, "submap": self.ids[i].submap, "frame": self.ids[i].frame, "score": float(s)}
-            for r, (s, i) in enumerate(zip(scores[0][:top_frames], idx[0][:top_frames], strict=True))
-            if i >= 0
-        ]
+        frames, listed = [], set()
+        for r, (s, i) in enumerate(zip(scores[0][:top_frames], idx[0][:top_frames], strict=True)):
+            if i < 0 or (self.ids[i].submap, self.ids[i].reference) in listed:
+                continue  # a keyframe is listed once, for itself or the first view standing for it
+            entry = {"rank": r + 1, "submap": self.ids[i].submap, "frame": self.ids[i].reference, "score": float(s)}
+            if self.ids[i].keyframe is not None:
+                entry["view"] = self.ids[i].frame
+            frames.append(entry)
+            listed.add((self.ids[i].submap, self.ids[i].reference))
         return found, frames
 
 
@@ -163,7 +176,7 @@ def collapse_to_submaps(scores: np.ndarray, idx: np.ndarray, ids: list[FrameId],
     for r, (s, i) in enumerate(zip(scores, idx, strict=True)):
         if i < 0 or ids[i].submap in best:
             continue
-        best[ids[i].submap] = Candidate(len(best) + 1, ids[i].submap, float(s), ids[i].frame, r + 1)
+        best[ids[i].submap] = Candidate(len(best) + 1, ids[i].submap, float(s), ids[i].reference, r + 1)
         if len(best) == top_submaps:
             break
     return list(best.values())

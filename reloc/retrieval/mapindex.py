@@ -1,4 +1,5 @@
-"""Indexing a map: one global descriptor per keyframe of every submap, into a `FrameIndex`."""
+"""Indexing a map: one global descriptor per keyframe of every submap (and per view rendered at
+revisit poses, when given), into a `FrameIndex`."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import platform
 import time
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import faiss
 import torch
@@ -15,6 +17,9 @@ from reloc.retrieval.descriptors import GlobalDescriptor
 from reloc.retrieval.index import FrameId, FrameIndex, IndexConfig
 from splatmap.mapdata import load_map
 from splatmap.submap import load_submap
+
+if TYPE_CHECKING:
+    from reloc.retrieval.views import SubmapViews
 
 
 def default_index_dir(map_root: Path, descriptor: str) -> Path:
@@ -32,11 +37,31 @@ def map_keyframes(map_root: Path) -> tuple[list[FrameId], list[Path]]:
     return ids, paths
 
 
+def view_entries(map_root: Path, views: list[SubmapViews]) -> tuple[list[FrameId], list[Path]]:
+    """The rendered views' index entries and image files, submap after submap."""
+    root = Path(map_root).resolve()
+    ids, paths = [], []
+    for sv in views:
+        for name, path, keyframe in zip(sv.names, sv.image_paths(), sv.keyframes, strict=True):
+            ids.append(FrameId(sv.submap, name, str(path.resolve().relative_to(root)), keyframe))
+            paths.append(path)
+    return ids, paths
+
+
 def index_map(
-    map_root: Path, descriptor: GlobalDescriptor, config: IndexConfig = IndexConfig(), batch_size: int = 16
+    map_root: Path,
+    descriptor: GlobalDescriptor,
+    config: IndexConfig = IndexConfig(),
+    batch_size: int = 16,
+    views: list[SubmapViews] | None = None,
 ) -> FrameIndex:
-    """Describe all keyframes of the map at `map_root` and index them; meta records how."""
+    """Describe all keyframes of the map at `map_root` (then `views`, `reloc.retrieval.views`) and
+    index them; meta records how."""
     ids, paths = map_keyframes(map_root)
+    keyframes = len(ids)
+    if views:
+        view_ids, view_paths = view_entries(map_root, views)
+        ids, paths = ids + view_ids, paths + view_paths
     start = time.perf_counter()
     with Progress() as progress:
         descriptors = descriptor.describe(paths, batch_size, progress)
@@ -49,6 +74,8 @@ def index_map(
             **descriptor.settings(),
             "map": str(Path(map_root).resolve()),
             "submaps": len({i.submap for i in ids}),
+            "keyframes": keyframes,
+            "views": len(ids) - keyframes,
             "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
             "describe_seconds": round(describe_s, 3),
             "versions": {"faiss": faiss.__version__, "torch": torch.__version__, "python": platform.python_version()},

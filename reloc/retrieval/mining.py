@@ -28,8 +28,8 @@ from typing import Literal
 
 import numpy as np
 
-from reloc.world.overlap import query_points, view_angle_deg
-from splatmap.camera import c2w_cv_from_gl, project_points
+from reloc.world.overlap import query_points
+from splatmap.camera import c2w_cv_from_gl
 from splatmap.mapdata import load_map
 from splatmap.submap import load_submap
 
@@ -81,24 +81,67 @@ def map_views(map_root: Path, depth: Literal["mvs", "gt"] = "mvs") -> list[View]
     return views
 
 
-def seen_masks(anchor: View, views: list[View], cfg: MiningConfig) -> np.ndarray:
+class ViewStack:
+    """`views` with their poses, intrinsics and depth maps stacked, one group per depth size, so
+    that a set of points is tested against many views at once (`points_seen_by` for each)."""
+
+    def __init__(self, views: list[View]):
+        self.count = len(views)
+        self.centres = np.stack([v.c2w_cv[:3, 3] for v in views]) if views else np.zeros((0, 3))
+        by_shape: dict[tuple[int, int], list[int]] = {}
+        for i, v in enumerate(views):
+            by_shape.setdefault(v.depth.shape, []).append(i)
+        self.groups = [
+            (
+                np.array(idx),
+                np.stack([views[i].c2w_cv[:3, :3] for i in idx]),
+                np.stack([views[i].K for i in idx]),
+                np.stack([views[i].depth for i in idx]),
+            )
+            for idx in by_shape.values()
+        ]
+
+    def seen(self, points: np.ndarray, which: np.ndarray, cfg: MiningConfig, near: float = 0.1) -> np.ndarray:
+        """`[count, M]` bool: whether each of `points [M, 3]` shows in each view (`points_seen_by`:
+        inside its image, in front of it by more than `near`, within `2 far` of it, its depth at
+        the pixel within `depth_tol`); rows not in the bool mask `which [count]` stay False."""
+        out = np.zeros((self.count, len(points)), bool)
+        for idx, R, K, depth in self.groups:
+            local = np.flatnonzero(which[idx])
+            if not len(local) or not len(points):
+                continue
+            offset = points[None] - self.centres[idx[local]][:, None]  # [G, M, 3]
+            pc = offset @ R[local]  # camera frame: (p - C) R
+            z = pc[..., 2]
+            front = z > near
+            zs = np.where(front, z, 1.0)
+            u = np.where(front, K[local, 0, 0, None] * pc[..., 0] / zs + K[local, 0, 2, None], -1.0)
+            v = np.where(front, K[local, 1, 1, None] * pc[..., 1] / zs + K[local, 1, 2, None], -1.0)
+            h, w = depth.shape[1:]
+            inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+            inside &= np.linalg.norm(offset, axis=-1) <= 2 * cfg.far
+            g, m = np.nonzero(inside)
+            d = depth[local[g], v[g, m].astype(int), u[g, m].astype(int)]
+            ok = (d > 0) & (np.abs(d - z[g, m]) <= cfg.depth_tol * z[g, m])
+            out[idx[local[g[ok]]], m[ok]] = True
+        return out
+
+
+def seen_masks(anchor: View, views: list[View], cfg: MiningConfig, stack: ViewStack | None = None) -> np.ndarray:
     """`[len(views), M]` bool: which of `anchor`'s M ground points (its pixel grid between `near`
     and `far`; M = 0 when fewer than `min_points`) each view sees (`points_seen_by`); views beyond
-    reloc-synth's reach of `2 far + 10` m see none."""
+    reloc-synth's reach of `2 far + 10` m see none. `stack`: `ViewStack(views)`, when made once
+    for many anchors."""
     pts = query_points(anchor.c2w_cv, anchor.K, anchor.depth, cfg.near, cfg.far)
     if len(pts) < cfg.min_points:
         pts = pts[:0]
-    masks = np.zeros((len(views), len(pts)), bool)
-    centre = anchor.c2w_cv[:3, 3]
-    for i, v in enumerate(views):
-        if len(pts) and np.linalg.norm(v.c2w_cv[:3, 3] - centre) <= 2 * cfg.far + 10:
-            masks[i] = points_seen_by(pts, v, cfg)
-    return masks
+    stack = stack or ViewStack(views)
+    return stack.seen(pts, np.linalg.norm(stack.centres - anchor.c2w_cv[:3, 3], axis=1) <= 2 * cfg.far + 10, cfg)
 
 
-def seen_shares(anchor: View, views: list[View], cfg: MiningConfig) -> np.ndarray:
-    """`[len(views)]`: the share of `anchor`'s ground that each view sees."""
-    return _shares(seen_masks(anchor, views, cfg))
+def seen_shares(anchor: View, views: list[View], cfg: MiningConfig, stack: ViewStack | None = None) -> np.ndarray:
+    """`[len(views)]`: the share of `anchor`'s ground that each view sees (`stack` as `seen_masks`)."""
+    return _shares(seen_masks(anchor, views, cfg, stack))
 
 
 def _shares(masks: np.ndarray) -> np.ndarray:
@@ -109,22 +152,17 @@ def _shares(masks: np.ndarray) -> np.ndarray:
 def points_seen_by(points: np.ndarray, view: View, cfg: MiningConfig) -> np.ndarray:
     """Whether each world point `[M, 3]` shows in `view`: inside its image, in front of it, within
     `2 far` of it, and its depth map at the pixel within `depth_tol` of the point's depth."""
-    h, w = view.depth.shape
-    inside, u, v, z = project_points(points, view.c2w_cv, view.K, w, h)
-    inside &= np.linalg.norm(points - view.c2w_cv[:3, 3], axis=1) <= 2 * cfg.far
-    seen = np.zeros(len(points), bool)
-    idx = np.flatnonzero(inside)
-    d = view.depth[v[idx].astype(int), u[idx].astype(int)]
-    seen[idx] = (d > 0) & (np.abs(d - z[idx]) <= cfg.depth_tol * z[idx])
-    return seen
+    return ViewStack([view]).seen(points, np.ones(1, bool), cfg)[0]
 
 
-def relevance(anchor: View, views: list[View], cfg: MiningConfig) -> tuple[dict[str, float], np.ndarray]:
+def relevance(
+    anchor: View, views: list[View], cfg: MiningConfig, stack: ViewStack | None = None
+) -> tuple[dict[str, float], np.ndarray]:
     """`(overlap per submap, covisible [len(views)] bool)` for `anchor`: reloc-synth's
     `relevant_submaps` and `covisible_keyframes` rules (reloc/world/overlap.py `relevance`), from
     depth maps. Overlap: the share of `anchor`'s ground that at least one of the submap's keyframes
-    sees (submaps seeing none left out)."""
-    masks = seen_masks(anchor, views, cfg)
+    sees (submaps seeing none left out). `stack` as `seen_masks`."""
+    masks = seen_masks(anchor, views, cfg, stack)
     overlaps = {}
     for submap in dict.fromkeys(v.submap for v in views):
         union = masks[[v.submap == submap for v in views]].any(axis=0)
@@ -140,13 +178,15 @@ def submap_overlaps(anchor: View, views: list[View], cfg: MiningConfig) -> dict[
 
 def covisible(anchor: View, views: list[View], shares: np.ndarray, cfg: MiningConfig) -> np.ndarray:
     """`[len(views)]` bool: the views covisible with `anchor` (see the module docstring)."""
-    angles = np.array([view_angle_deg(v.c2w_cv, anchor.c2w_cv) for v in views])
+    axes = np.stack([v.c2w_cv[:3, 2] for v in views])  # view_angle_deg for every view at once
+    angles = np.degrees(np.arccos(np.clip(axes @ anchor.c2w_cv[:3, 2], -1.0, 1.0)))
     return (shares >= cfg.covisible_min) & (angles <= cfg.max_angle_deg)
 
 
 def seen_matrix(views: list[View], cfg: MiningConfig) -> np.ndarray:
     """`[N, N]`: row i, the share of view i's ground that each view sees (the diagonal: itself)."""
-    return np.stack([seen_shares(a, views, cfg) for a in views])
+    stack = ViewStack(views)
+    return np.stack([seen_shares(a, views, cfg, stack) for a in views])
 
 
 def covisible_pairs(views: list[View], seen: np.ndarray, cfg: MiningConfig) -> list[tuple[int, int]]:
