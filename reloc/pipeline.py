@@ -351,15 +351,15 @@ def index(cfg: IndexStage) -> tuple[Path, dict]:
         name = "effnet_salad"
     out = cfg.out or default_index_dir(cfg.map, name)
     views = map_revisit_views(cfg.map, cfg.views_config, cfg.device) if cfg.views else None
-    adaptation = None
+    adaptation = described = None
     if cfg.adapt:
-        head, adaptation = adapt_head(cfg.map, cfg.adaptation, cfg.device, views)
+        head, adaptation, described = adapt_head(cfg.map, cfg.adaptation, cfg.device, views)
         weights = out / HEAD_FILE
         save_head(head, adaptation, cfg.adaptation, weights)
     descriptor = make_descriptor(name, weights, cfg.device)
     if name == "effnet_salad" and not cfg.adapt:  # a head given with --weights: made for this map?
         check_head_map(descriptor.report, descriptor.weights, cfg.map)
-    built = index_map(cfg.map, descriptor, cfg.index, cfg.batch_size, views)
+    built = index_map(cfg.map, descriptor, cfg.index, cfg.batch_size, views, described)
     if views is not None:
         built.meta["views_config"] = asdict(cfg.views_config)
     if adaptation is not None:

@@ -62,7 +62,7 @@ def test_the_adapted_head_retrieves_revisits_better_than_the_unadapted_descripto
 
 def test_a_saved_head_reloads_to_the_same_descriptors(tiny_world, tmp_path):
     cfg = AdaptConfig(depth="gt", epochs=2)
-    head, report = adapt_head(tiny_world, cfg)
+    head, report, described = adapt_head(tiny_world, cfg)
     save_head(head, report, cfg, tmp_path / HEAD_FILE)
     _, paths = map_keyframes(tiny_world)
     images = load_images(paths[:4], cfg.image_size)
@@ -74,11 +74,13 @@ def test_a_saved_head_reloads_to_the_same_descriptors(tiny_world, tmp_path):
     np.testing.assert_allclose(np.linalg.norm(got, axis=1), 1.0, atol=1e-5)
     assert reloaded.dim == got.shape[1] == 16 * 32 + 64
     assert reloaded.settings()["adapted_to"] == report["map_fingerprint"] == map_fingerprint(tiny_world)
+    # What adapting hands the index is what the reloaded descriptor gives every keyframe.
+    np.testing.assert_allclose(described, reloaded.describe(paths), atol=1e-5)
 
 
 def test_a_head_adapted_to_another_map_is_refused_naming_both(tiny_world, tmp_path):
     cfg = AdaptConfig(depth="gt", epochs=1)
-    head, report = adapt_head(tiny_world, cfg)
+    head, report, _ = adapt_head(tiny_world, cfg)
     save_head(head, report, cfg, tmp_path / HEAD_FILE)
     other = tmp_path / "moved"
     shutil.copytree(tiny_world, other)

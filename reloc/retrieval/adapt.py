@@ -12,7 +12,7 @@ left out. Training minimises a multi-positive InfoNCE loss over batches of ancho
 each, and each anchor's hardest negatives under the head of the previous epoch (the far-apart
 places the descriptor confuses).
 
-    head, report = adapt_head(MAP, AdaptConfig())    # mines, caches the backbone's features, trains
+    head, report, _ = adapt_head(MAP, AdaptConfig())  # mines, caches the backbone's features, trains
     save_head(head, report, MAP/retrieval/effnet_salad/head.pt)
     descriptor = make_descriptor("effnet_salad", MAP/retrieval/effnet_salad/head.pt)
 
@@ -185,10 +185,12 @@ def _one_of(row: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
 
 def adapt_head(
     map_root: Path, cfg: AdaptConfig = AdaptConfig(), device: str = "cpu", rendered: list[SubmapViews] | None = None
-) -> tuple[SaladHead, dict]:
+) -> tuple[SaladHead, dict, np.ndarray]:
     """Mine the map's keyframes (and the views `rendered` at revisit poses, `reloc.retrieval.views`),
-    describe them with the frozen backbone and train the head on them; returns the head and a
-    report (pair counts, losses, seconds per stage, the map's identity)."""
+    describe them with the frozen backbone and train the head on them; returns the head, a report
+    (pair counts, losses, seconds per stage, the map's identity), and the trained head's
+    descriptors `[N, dim]` of the keyframes then the views (`index_map`'s entries, in its order:
+    indexing needs no second pass of the backbone)."""
     from reloc.retrieval.mapindex import map_keyframes, view_entries  # FAISS: not at this module's import
 
     start = time.perf_counter()
@@ -210,6 +212,8 @@ def adapt_head(
         features = torch.cat(chunks)
         described = time.perf_counter()
         head, losses = train_head(features, supervision, cfg, progress)
+        with torch.no_grad():
+            descriptors = torch.cat([describe(head, features[s : s + 64]) for s in range(0, len(features), 64)])
     report = {
         "map": str(Path(map_root).resolve()),
         "map_fingerprint": map_fingerprint(map_root),
@@ -225,7 +229,7 @@ def adapt_head(
         },
         "device": device,
     }
-    return head, report
+    return head, report, descriptors.cpu().numpy()
 
 
 def save_head(head: SaladHead, report: dict, cfg: AdaptConfig, path: Path) -> None:

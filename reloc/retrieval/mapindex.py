@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import faiss
+import numpy as np
 import torch
 from rich.progress import Progress
 
@@ -54,17 +55,24 @@ def index_map(
     config: IndexConfig = IndexConfig(),
     batch_size: int = 16,
     views: list[SubmapViews] | None = None,
+    descriptors: np.ndarray | None = None,
 ) -> FrameIndex:
     """Describe all keyframes of the map at `map_root` (then `views`, `reloc.retrieval.views`) and
-    index them; meta records how."""
+    index them; meta records how. `descriptors [N, dim]`: theirs already computed by `descriptor`
+    (the adapted head's, from its training), in that order."""
     ids, paths = map_keyframes(map_root)
     keyframes = len(ids)
     if views:
         view_ids, view_paths = view_entries(map_root, views)
         ids, paths = ids + view_ids, paths + view_paths
     start = time.perf_counter()
-    with Progress() as progress:
-        descriptors = descriptor.describe(paths, batch_size, progress)
+    if descriptors is None:
+        with Progress() as progress:
+            descriptors = descriptor.describe(paths, batch_size, progress)
+    elif descriptors.shape != (len(paths), descriptor.dim):
+        raise ValueError(
+            f"{len(paths)} index entries need [{len(paths)}, {descriptor.dim}] descriptors, got {descriptors.shape}"
+        )
     describe_s = time.perf_counter() - start
     index = FrameIndex.build(
         descriptors,
