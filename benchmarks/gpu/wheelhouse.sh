@@ -49,7 +49,9 @@ mv "$wh/requirements.txt.new" "$wh/requirements.txt"  # last: install.sh takes i
 
 slim() {  # slim WHEEL_GLOB MEMBER_PRESENT SLIM_WHEEL_ARGS...: once, when the wheel still holds MEMBER_PRESENT
   local wheel; wheel=$(ls "$wh"/wheels/$1 2>/dev/null || true); shift
-  [ -n "$wheel" ] && unzip -l "$wheel" | grep -q "$1" || return 0; shift
+  # grep reads the whole listing: with -q it would stop at the first match, and pipefail would take
+  # unzip's SIGPIPE for "no match" (the wheel left unslimmed).
+  [ -n "$wheel" ] && unzip -l "$wheel" | grep "$1" >/dev/null || return 0; shift
   part "$wheel (slimmed)"
   "$PY" -m benchmarks.gpu.slim_wheel "$wheel" "$wh/slim" "$@"
   mv "$wh/slim/$(basename "$wheel")" "$wheel" && rmdir "$wh/slim"
