@@ -26,7 +26,7 @@ import torch
 
 from reloc.eval.localize import find_runs
 from reloc.train.map import ScheduleChanges, TrainMapStage, plan, train_map
-from reloc.train.runs import checkpoint_step, progress
+from reloc.train.runs import INCOMPLETE_DIR, checkpoint_step, progress, set_aside_incomplete
 
 METHODS = ["regsplatfacto-lidar", "regsplatfacto-chamfer-lidar"]
 """LiDAR-seeded, so that 40 steps leave Gaussians opaque enough for 6DGS rays; neither needs MVS priors."""
@@ -220,3 +220,17 @@ def test_ctrl_c_stops_the_runs_under_way_and_keeps_the_finished(local_runs, worl
     for m in METHODS:
         assert runs[f"submap_000/{m}"]["status"] == "done" and runs[f"submap_000/{m}"]["attempts"] == 0
     assert {c: c.stat().st_mtime_ns for c in finished} == finished  # the finished runs untouched
+
+
+def test_a_checkpoint_cut_short_is_set_aside_and_the_previous_one_resumed(tmp_path):
+    models = tmp_path / "nerfstudio_models"
+    models.mkdir()
+    for step in (499, 999):
+        torch.save({"step": step, "pipeline": {"w": torch.arange(4096.0)}}, models / f"step-{step:09d}.ckpt")
+    cut = models / "step-000000999.ckpt"
+    cut.write_bytes(cut.read_bytes()[: cut.stat().st_size // 2])  # killed while saving
+    assert checkpoint_step(tmp_path) == 499
+    moved = set_aside_incomplete(tmp_path)
+    assert moved == [tmp_path / INCOMPLETE_DIR / cut.name] and moved[0].is_file()
+    assert [p.name for p in models.iterdir()] == ["step-000000499.ckpt"]
+    assert torch.load(models / "step-000000499.ckpt", weights_only=True)["step"] == 499

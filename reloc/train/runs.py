@@ -18,6 +18,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -84,10 +85,33 @@ class Job:
         return self.runs / "logs" / f"{self.submap}__{self.method}.log"
 
 
+INCOMPLETE_DIR = "incomplete_checkpoints"
+"""Where `set_aside_incomplete` moves checkpoints cut short, inside the run's folder."""
+
+
+def _checkpoints(run_dir: Path) -> dict[int, Path]:
+    """Step → file of every nerfstudio checkpoint in `run_dir`."""
+    return {int(p.stem.split("-")[1]): p for p in (run_dir / "nerfstudio_models").glob("step-*.ckpt")}
+
+
 def checkpoint_step(run_dir: Path) -> int | None:
-    """Step of the latest nerfstudio checkpoint in `run_dir`, None without one."""
-    steps = [int(p.stem.split("-")[1]) for p in (run_dir / "nerfstudio_models").glob("step-*.ckpt")]
+    """Step of the latest complete nerfstudio checkpoint in `run_dir`, None without one. A
+    checkpoint is a zip archive (torch.save); one whose write was cut short (the process killed
+    while saving) has no central directory at its end and does not count."""
+    steps = [step for step, path in _checkpoints(run_dir).items() if zipfile.is_zipfile(path)]
     return max(steps) if steps else None
+
+
+def set_aside_incomplete(run_dir: Path) -> list[Path]:
+    """Move the checkpoints cut short (`checkpoint_step`) out of nerfstudio's folder into
+    `run_dir / INCOMPLETE_DIR`, so that resuming loads the latest complete one (nerfstudio takes
+    the highest step it finds); returns where they went."""
+    moved = []
+    for path in _checkpoints(run_dir).values():
+        if not zipfile.is_zipfile(path):
+            (run_dir / INCOMPLETE_DIR).mkdir(exist_ok=True)
+            moved.append(path.rename(run_dir / INCOMPLETE_DIR / path.name))
+    return moved
 
 
 def trained(job: Job) -> bool:

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Literal
 
 from reloc.pipeline import TrainStage, ns_train_argv
-from reloc.train.runs import Job, checkpoint_step, progress, sixdgs_done, trained
+from reloc.train.runs import Job, checkpoint_step, progress, set_aside_incomplete, sixdgs_done, trained
 
 POLL_S = 0.5
 """How often a running attempt reads its trainer's progress file."""
@@ -129,6 +129,7 @@ def attempt_spec(job: Job, place: Placement) -> dict:
     checkpoint) unless trained, the 6DGS module unless done."""
     ns_train = None
     if not trained(job):
+        set_aside_incomplete(job.run_dir)  # a save cut short would stop every resume
         step = checkpoint_step(job.run_dir)
         stage = TrainStage(
             job.method,
