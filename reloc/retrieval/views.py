@@ -222,6 +222,7 @@ def save_views(views: SubmapViews, folder: Path, key: dict) -> None:
     """Write `views` to `folder` (images, then `views.npz` last and atomically: a cut write leaves
     no npz, so the submap is rendered again)."""
     folder.mkdir(parents=True, exist_ok=True)
+    (folder / "views.npz").unlink(missing_ok=True)  # first: older images must not pass for these
     for old in folder.glob("view_*.png"):
         old.unlink()
     views.folder = folder
