@@ -79,15 +79,16 @@ def yaw_pitch_roll_matrix(yaw: float, pitch: float, roll: float) -> np.ndarray:
 def project_points(
     points: np.ndarray, c2w_cv: np.ndarray, K: np.ndarray, width: int, height: int, near: float = 0.1
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """`(inside [N] bool, u [N], v [N], z [N])`: pixel coordinates and z-depth of world points
-    `[N, 3]` in a camera (camera-to-world, OpenCV axes); inside = in front (z > near) and in the image.
+    """`(inside [..., N] bool, u, v, z [..., N])`: pixel coordinates and z-depth of world points
+    `[N, 3]` in a camera `c2w_cv [..., 4, 4]` (camera-to-world, OpenCV axes; a stack of cameras
+    with `K [..., 3, 3]` gives one row each); inside = in front (z > near) and in the image.
     u, v are -1 behind the camera."""
-    pc = (points - c2w_cv[:3, 3]) @ c2w_cv[:3, :3]
-    z = pc[:, 2]
+    pc = (points - c2w_cv[..., None, :3, 3]) @ c2w_cv[..., :3, :3]
+    z = pc[..., 2]
     front = z > near
-    u, v = np.full(len(z), -1.0), np.full(len(z), -1.0)
-    u[front] = K[0, 0] * pc[front, 0] / z[front] + K[0, 2]
-    v[front] = K[1, 1] * pc[front, 1] / z[front] + K[1, 2]
+    zs = np.where(front, z, 1.0)
+    u = np.where(front, K[..., 0, 0, None] * pc[..., 0] / zs + K[..., 0, 2, None], -1.0)
+    v = np.where(front, K[..., 1, 1, None] * pc[..., 1] / zs + K[..., 1, 2, None], -1.0)
     return front & (u >= 0) & (u < width) & (v >= 0) & (v < height), u, v, z
 
 

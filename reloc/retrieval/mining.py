@@ -28,10 +28,10 @@ from typing import Literal
 
 import numpy as np
 
-from reloc.world.overlap import query_points
-from splatmap.camera import c2w_cv_from_gl
+from reloc.world.overlap import query_points, view_angle_deg
+from splatmap.camera import c2w_cv_from_gl, project_points
 from splatmap.mapdata import load_map
-from splatmap.submap import load_submap
+from splatmap.submap import Keyframe, load_submap
 
 
 @dataclass(frozen=True)
@@ -64,20 +64,30 @@ class View:
     """[H, W] z-depth, metres; 0 where unknown."""
 
 
+def depth_path(kf: Keyframe, depth: Literal["mvs", "gt"]) -> Path | None:
+    """Keyframe `kf`'s MVS depth prior file (`reloc-mvs`) or, on synthetic worlds, its exact depth's."""
+    return kf.depth_path if depth == "mvs" else kf.gt_depth_path
+
+
+def keyframe_depth(submap_path: Path, kf: Keyframe, depth: Literal["mvs", "gt"]) -> np.ndarray:
+    """`[H, W]` float32: keyframe `kf`'s `depth_path` read; raises naming the submap and keyframe
+    that have none."""
+    path = depth_path(kf, depth)
+    if path is None:
+        fix = "run reloc-mvs first" if depth == "mvs" else "only synthetic worlds have exact depth"
+        raise FileNotFoundError(
+            f"{Path(submap_path) / 'transforms.json'}: keyframe {kf.name} has no {depth} depth ({fix})"
+        )
+    return np.load(path).astype(np.float32)
+
+
 def map_views(map_root: Path, depth: Literal["mvs", "gt"] = "mvs") -> list[View]:
-    """Every keyframe of every submap of the map, with its MVS depth prior (`reloc-mvs`) or, on
-    synthetic worlds, its exact depth; raises naming the keyframe that has none."""
+    """Every keyframe of every submap of the map, with its `keyframe_depth`, in the world frame."""
     views = []
     for entry in load_map(map_root):
         for kf in load_submap(entry.path, check_images=False).keyframes:
-            path = kf.depth_path if depth == "mvs" else kf.gt_depth_path
-            if path is None:
-                fix = "run reloc-mvs first" if depth == "mvs" else "only synthetic worlds have exact depth"
-                raise FileNotFoundError(
-                    f"{entry.path / 'transforms.json'}: keyframe {kf.name} has no {depth} depth ({fix})"
-                )
             c2w_cv = entry.T_world_submap @ c2w_cv_from_gl(kf.c2w_gl)
-            views.append(View(entry.name, kf.name, c2w_cv, kf.intrinsics.K(), np.load(path).astype(np.float32)))
+            views.append(View(entry.name, kf.name, c2w_cv, kf.intrinsics.K(), keyframe_depth(entry.path, kf, depth)))
     return views
 
 
@@ -94,32 +104,24 @@ class ViewStack:
         self.groups = [
             (
                 np.array(idx),
-                np.stack([views[i].c2w_cv[:3, :3] for i in idx]),
+                np.stack([views[i].c2w_cv for i in idx]),
                 np.stack([views[i].K for i in idx]),
                 np.stack([views[i].depth for i in idx]),
             )
             for idx in by_shape.values()
         ]
 
-    def seen(self, points: np.ndarray, which: np.ndarray, cfg: MiningConfig, near: float = 0.1) -> np.ndarray:
-        """`[count, M]` bool: whether each of `points [M, 3]` shows in each view (`points_seen_by`:
-        inside its image, in front of it by more than `near`, within `2 far` of it, its depth at
-        the pixel within `depth_tol`); rows not in the bool mask `which [count]` stay False."""
+    def seen(self, points: np.ndarray, which: np.ndarray, cfg: MiningConfig) -> np.ndarray:
+        """`[count, M]` bool: whether each of `points [M, 3]` shows in each view (`points_seen_by`);
+        rows not in the bool mask `which [count]` stay False."""
         out = np.zeros((self.count, len(points)), bool)
-        for idx, R, K, depth in self.groups:
+        for idx, c2w, K, depth in self.groups:
             local = np.flatnonzero(which[idx])
             if not len(local) or not len(points):
                 continue
-            offset = points[None] - self.centres[idx[local]][:, None]  # [G, M, 3]
-            pc = offset @ R[local]  # camera frame: (p - C) R
-            z = pc[..., 2]
-            front = z > near
-            zs = np.where(front, z, 1.0)
-            u = np.where(front, K[local, 0, 0, None] * pc[..., 0] / zs + K[local, 0, 2, None], -1.0)
-            v = np.where(front, K[local, 1, 1, None] * pc[..., 1] / zs + K[local, 1, 2, None], -1.0)
             h, w = depth.shape[1:]
-            inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-            inside &= np.linalg.norm(offset, axis=-1) <= 2 * cfg.far
+            inside, u, v, z = project_points(points, c2w[local], K[local], w, h)  # [G, M] each
+            inside &= np.linalg.norm(points[None] - c2w[local, None, :3, 3], axis=-1) <= 2 * cfg.far
             g, m = np.nonzero(inside)
             d = depth[local[g], v[g, m].astype(int), u[g, m].astype(int)]
             ok = (d > 0) & (np.abs(d - z[g, m]) <= cfg.depth_tol * z[g, m])
@@ -178,8 +180,7 @@ def submap_overlaps(anchor: View, views: list[View], cfg: MiningConfig) -> dict[
 
 def covisible(anchor: View, views: list[View], shares: np.ndarray, cfg: MiningConfig) -> np.ndarray:
     """`[len(views)]` bool: the views covisible with `anchor` (see the module docstring)."""
-    axes = np.stack([v.c2w_cv[:3, 2] for v in views])  # view_angle_deg for every view at once
-    angles = np.degrees(np.arccos(np.clip(axes @ anchor.c2w_cv[:3, 2], -1.0, 1.0)))
+    angles = view_angle_deg(np.stack([v.c2w_cv for v in views]), anchor.c2w_cv)
     return (shares >= cfg.covisible_min) & (angles <= cfg.max_angle_deg)
 
 

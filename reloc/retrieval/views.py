@@ -47,7 +47,7 @@ from rich.progress import Progress
 from reloc.pose.novel_pnp import NovelPnPConfig, below_horizon, sample_reference_poses
 from reloc.pose.textured import KeyframeMesh, TextureConfig, texture
 from reloc.retrieval.descriptors import read_rgb
-from reloc.retrieval.mining import MiningConfig, View, seen_shares
+from reloc.retrieval.mining import MiningConfig, View, ViewStack, depth_path, keyframe_depth, seen_shares
 from splatmap.camera import c2w_cv_from_gl
 from splatmap.mapdata import SubmapEntry, load_map
 from splatmap.submap import load_submap, read_lidar
@@ -132,7 +132,7 @@ def _key(entry: SubmapEntry, cfg: RevisitViewConfig) -> dict:
     sub = load_submap(entry.path, check_images=False)
     rows = []
     for kf in sub.keyframes:
-        path = kf.depth_path if cfg.depth == "mvs" else kf.gt_depth_path
+        path = depth_path(kf, cfg.depth)
         stamp = os.stat(path).st_mtime_ns if path is not None and path.is_file() else None
         rows.append([kf.name, np.round(c2w_cv_from_gl(kf.c2w_gl), 4).tolist(), str(path), stamp])
     digest = hashlib.blake2b(json.dumps(rows).encode(), digest_size=8).hexdigest()
@@ -152,14 +152,8 @@ def render_submap_views(
     kfs = sorted(sub.keyframes, key=lambda k: (k.timestamp if k.timestamp is not None else 0.0, k.name))
     images, depths, Ks, c2ws = [], [], [], []
     for kf in kfs:
-        path = kf.depth_path if cfg.depth == "mvs" else kf.gt_depth_path
-        if path is None:
-            fix = "run reloc-mvs first" if cfg.depth == "mvs" else "only synthetic worlds have exact depth"
-            raise FileNotFoundError(
-                f"{entry.path / 'transforms.json'}: keyframe {kf.name} has no {cfg.depth} depth ({fix})"
-            )
+        depths.append(keyframe_depth(entry.path, kf, cfg.depth))
         images.append(read_rgb(kf.image_path))
-        depths.append(np.load(path).astype(np.float32))
         Ks.append(kf.intrinsics.K())
         c2ws.append(c2w_cv_from_gl(kf.c2w_gl))
     images_np, depths_np = np.stack(images), np.stack(depths)
@@ -189,6 +183,7 @@ def render_submap_views(
     K_depth = _scaled(K, 1 / s)
     poses = sample_reference_poses(c2w_kf, read_lidar(sub.lidar_path), cfg.poses)
     kf_views = [View(entry.name, kf.name, c2w, k, d) for kf, c2w, k, d in zip(kfs, c2w_kf, Ks, depths_np, strict=True)]
+    kf_stack = ViewStack(kf_views)  # once: every view is tested against the same keyframes
     out_images, out_depths, kept, sources = [], [], [], []
     for c2w in poses:
         depth = mesh.depth(c2w, K, width, height)
@@ -199,7 +194,7 @@ def render_submap_views(
             continue
         rgb = np.where(seen_np[..., None], colour.cpu().numpy(), fill)
         small = np.where(seen_np, depth, 0.0)[s // 2 :: s, s // 2 :: s].astype(np.float32)
-        shares = seen_shares(View(entry.name, "", c2w, K_depth, small), kf_views, MiningConfig())
+        shares = seen_shares(View(entry.name, "", c2w, K_depth, small), kf_views, MiningConfig(), kf_stack)
         out_images.append((rgb * 255 + 0.5).clip(0, 255).astype(np.uint8))
         out_depths.append(small)
         kept.append(entry.T_world_submap @ c2w)
@@ -242,13 +237,13 @@ def save_views(views: SubmapViews, folder: Path, key: dict) -> None:
     os.replace(part, folder / "views.npz")
 
 
-def load_views(folder: Path, submap: str, key: dict | None = None) -> SubmapViews | None:
-    """The views saved in `folder`, or None when there are none, they are unreadable, or (with
-    `key`) they were made from other keyframes or settings."""
+def load_views(folder: Path, submap: str, key: dict) -> SubmapViews | None:
+    """The views saved in `folder`, or None when there are none, they are unreadable, or they were
+    made from other keyframes or settings than `key` says."""
     path = folder / "views.npz"
     try:
         with np.load(path) as z:
-            if key is not None and json.loads(str(z["key"])) != json.loads(json.dumps(key, sort_keys=True)):
+            if json.loads(str(z["key"])) != json.loads(json.dumps(key, sort_keys=True)):
                 return None
             views = SubmapViews(
                 submap,
@@ -269,7 +264,7 @@ def load_views(folder: Path, submap: str, key: dict | None = None) -> SubmapView
 
 
 def map_revisit_views(
-    map_root: Path, cfg: RevisitViewConfig = RevisitViewConfig(), device: str = "cpu", overwrite: bool = False
+    map_root: Path, cfg: RevisitViewConfig = RevisitViewConfig(), device: str = "cpu"
 ) -> list[SubmapViews]:
     """Every submap's views, in map.json order: loaded from `views_dir(map_root, cfg) / <submap>` when
     saved there (`views_dir`) for the same keyframes, else rendered and saved (images are on disk,
@@ -282,7 +277,7 @@ def map_revisit_views(
         for entry in entries:
             folder = views_dir(root, cfg) / entry.name
             key = _key(entry, cfg)
-            views = None if overwrite else load_views(folder, entry.name, key)
+            views = load_views(folder, entry.name, key)
             if views is None:
                 views = render_submap_views(entry, cfg, device)
                 save_views(views, folder, key)

@@ -54,10 +54,11 @@ def seen_by(scene: TerrainScene, points: np.ndarray, vp: Viewpoint, max_range: f
     return ok
 
 
-def view_angle_deg(c2w_a: np.ndarray, c2w_b: np.ndarray) -> float:
-    """Angle between two cameras' optical axes (OpenCV z)."""
-    c = float(np.clip(c2w_a[:3, 2] @ c2w_b[:3, 2], -1.0, 1.0))
-    return float(np.degrees(np.arccos(c)))
+def view_angle_deg(c2w_a: np.ndarray, c2w_b: np.ndarray) -> np.ndarray:
+    """Angle in degrees between cameras' optical axes (OpenCV z): `c2w_a [..., 4, 4]` against
+    `c2w_b [4, 4]`, one angle per camera of `c2w_a` (a 0-d array for one)."""
+    c = np.clip((c2w_a[..., :3, 2] * c2w_b[:3, 2]).sum(-1), -1.0, 1.0)
+    return np.degrees(np.arccos(c))
 
 
 def relevance(
