@@ -21,6 +21,7 @@ import threading
 import time
 from pathlib import Path
 
+import psutil
 import pytest
 import torch
 
@@ -68,19 +69,39 @@ def stage(world: Path, out: Path, submaps: list[str], scheduler: str = "local") 
 
 
 def kill_after_checkpoint(cfg: TrainMapStage, key: str, stop: threading.Event) -> dict:
-    """In a thread: SIGKILL the `ns-train` of run `key` once it has saved a checkpoint and trained
-    past it (so that the retry must redo steps). Returns what it killed: `{"step", "checkpoint"}`."""
+    """In a thread: SIGKILL the attempt of run `key` (its `reloc.train.job` process, found by its
+    spec file, so that neither the trainer's once-a-second progress record nor the scheduler's
+    process tree matters) once it has saved a complete checkpoint before its last. The process is
+    stopped (SIGSTOP) before the checkpoint is read, so that the step recorded is the one the retry
+    must resume from. Returns what it killed: `{"pid", "checkpoint"}`."""
     (job,) = [j for j in plan(cfg) if j.key == key]
+    spec = str(job.run_dir / "reloc-train-attempt.json")
     killed: dict = {}
 
+    def attempt() -> psutil.Process | None:
+        for proc in psutil.process_iter(["cmdline"]):
+            if spec in (proc.info["cmdline"] or []):
+                return proc
+        return None
+
     def watch() -> None:
+        proc = None
         while not stop.is_set():
-            record, saved = progress(job), checkpoint_step(job.run_dir)
-            if record and saved is not None and record["step"] >= saved + 3 and record["step"] < STEPS - 5:
-                os.kill(record["pid"], signal.SIGKILL)
-                killed.update(step=record["step"], checkpoint=saved)
+            proc = proc or attempt()
+            saved = checkpoint_step(job.run_dir)
+            if proc is not None and saved is not None and saved < STEPS - 1:
+                try:
+                    proc.suspend()
+                    saved = checkpoint_step(job.run_dir)  # the process is frozen: this is final
+                    if saved < STEPS - 1:
+                        proc.kill()
+                        killed.update(pid=proc.pid, checkpoint=saved)
+                        return
+                    proc.resume()  # saved its last checkpoint meanwhile: too late to kill
+                except psutil.NoSuchProcess:
+                    pass
                 return
-            time.sleep(0.05)
+            time.sleep(0.01)
 
     threading.Thread(target=watch, daemon=True).start()
     return killed
