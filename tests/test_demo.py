@@ -220,6 +220,8 @@ def test_reloc_eval_end_to_end(shared_runs, tmp_path):
         "4",
         "--eval.novel-pnp.lateral-m",
         "0",
+        "--eval.pnp-frames",
+        "voted",  # `reloc-demo` (test_demo_end_to_end) runs the default, retrieved
         "--recon",
         str(recon_file),
         "--panels",

@@ -16,6 +16,7 @@ from reloc.pose.estimator import Candidate, PoseResult, QueryImage
 from reloc.pose.estimators import (
     ESTIMATORS,
     EstimatorContext,
+    Fallback,
     NovelPnPEstimator,
     PnPEstimator,
     Refined,
@@ -91,6 +92,8 @@ def test_registry_resolves_every_method_and_refuses_unknown_ones():
             "pnp-refined",
             "novel-pnp-refined",
             "novel-pnp-textured-refined",
+            "pnp-else-textured",
+            "pnp-else-textured-refined",
         )
     )
     assert DEFAULT_METHODS == ("6dgs-improved", "6dgs-paper", "pnp")
@@ -110,12 +113,20 @@ def test_registry_resolves_every_method_and_refuses_unknown_ones():
         refined = built[method]
         assert isinstance(refined, Refined) and isinstance(refined.base, cls) and refined.prior_method == base
         assert "refine" in refined.config_fields and refined.base.config_fields < refined.config_fields
+    fallback = built["pnp-else-textured"]
+    assert (
+        isinstance(fallback, Fallback)
+        and fallback.prior_method == "pnp"
+        and fallback.names == ("pnp", "novel-pnp-textured")
+    )
+    assert isinstance(fallback.first, PnPEstimator) and fallback.then.textured
+    assert isinstance(built["pnp-else-textured-refined"].base, Fallback)
     assert all(built[m].prior_method is None and "refine" not in built[m].config_fields for m in DEFAULT_METHODS)
     with pytest.raises(
         ValueError,
         match=r"unknown pose estimation method 'pnp-fine'; registered: \['6dgs-improved', "
         r"'6dgs-paper', 'pnp', 'novel-pnp', 'novel-pnp-textured', '6dgs-improved-refined', 'pnp-refined', "
-        r"'novel-pnp-refined', 'novel-pnp-textured-refined'\]",
+        r"'novel-pnp-refined', 'novel-pnp-textured-refined', 'pnp-else-textured', 'pnp-else-textured-refined'\]",
     ):
         make_estimator("pnp-fine", ctx)
 
@@ -198,6 +209,52 @@ def test_registered_estimators_run_through_evaluate(tiny_world, tmp_path, monkey
     assert summary["failures"]["world"]["truth"] == pytest.approx(untrained_share)
     settings = json.loads((tmp_path / "out" / "eval_config.json").read_text())
     assert "refine" in settings["config"]  # a method reads it
+
+
+def test_fallback_keeps_the_first_methods_poses_and_asks_the_second_only_where_it_has_none(
+    tiny_world, tmp_path, monkeypatch
+):
+    """`Fallback(first, then)` through `evaluate`: where `first` places the query (here: in
+    `submap_000` only) its pose and confidence are the result, `then` never runs and `first`'s
+    recorded results are reused, not made again; elsewhere `then`'s pose is the result, with
+    `first`'s failure kept."""
+    submaps = WorldSubmaps(tiny_world, untrained="")
+    queries = _retrieval(tiny_world, tmp_path / "retrieval.json", submaps)
+    truth = {q.name: c2w_cv_from_gl(q.c2w_gl_world) for q in queries}
+    in_submap = lambda name, entry: invert_rigid(entry.T_world_submap) @ truth[name]
+    shifted = lambda name, entry: in_submap(name, entry) @ rigid(np.eye(3), np.array([0.0, 0.0, 5.0]))
+    first_calls, then_calls = [], []
+    monkeypatch.setitem(
+        ESTIMATORS,
+        "first",
+        lambda ctx: Counted(lambda n, e: in_submap(n, e) if e.name == "submap_000" else None, first_calls, 0.7),
+    )
+    monkeypatch.setitem(ESTIMATORS, "then", lambda ctx: Counted(shifted, then_calls, 0.2))
+    monkeypatch.setitem(ESTIMATORS, "first-else-then", lambda ctx: Fallback(ctx, "first", "then"))
+    cfg = EvalConfig(methods=("first", "first-else-then"), top_k=3)
+    records = evaluate(tiny_world, tmp_path / "retrieval.json", [], tmp_path / "out", cfg, submaps=submaps)
+
+    tried = [(r["query"], c["submap"]) for r in records if r["method"] == "first" for c in r["candidates"]]
+    assert sorted(first_calls) == sorted(tried)  # the fallback reused every recorded result
+    assert sorted(then_calls) == sorted((q, s) for q, s in tried if s != "submap_000") != []
+    first = {(r["query"], c["submap"]): c for r in records if r["method"] == "first" for c in r["candidates"]}
+    for r in (r for r in records if r["method"] == "first-else-then"):
+        for c in r["candidates"]:
+            expected = (in_submap if c["submap"] == "submap_000" else shifted)(r["query"], submaps.entries[c["submap"]])
+            np.testing.assert_allclose(np.array(c["c2w_cv"]), expected)
+            assert c["confidence"] == (0.7 if c["submap"] == "submap_000" else 0.2)
+            assert c["ms"] >= first[(r["query"], c["submap"])]["ms"]  # the first's time counts
+            assert c["t_err_m"] == pytest.approx(0.0 if c["submap"] == "submap_000" else 5.0, abs=1e-9)
+    # Called alone, it runs `first` itself and keeps the evidence of both.
+    fallback = make_estimator("first-else-then", EstimatorContext(cfg))
+    assert fallback.prior_method == "first" and fallback.names == ("first", "then")
+    q = queries[0]
+    query = QueryImage(q.name, np.zeros((2, 2, 3), np.uint8), np.eye(3))
+    res = fallback.estimate(query, Candidate(submaps.get("submap_001", "world"), (), "frame_00000"))
+    assert res.diagnostics == {"chosen": "then", "first_failure": "sees nothing"}
+    assert set(res.timings) == {"guess"}
+    res = fallback.estimate(query, Candidate(submaps.get("submap_000", "world"), (), "frame_00000"))
+    assert res.diagnostics == {"chosen": "first"} and res.confidence == 0.7
 
 
 def test_refine_settings_stay_out_of_an_evaluation_that_reads_none(tiny_world, tmp_path, monkeypatch):

@@ -15,12 +15,11 @@ import torch
 from reloc.eval.ideal_map import IDEAL, IdealSubmaps
 from reloc.eval.localize import EvalConfig, evaluate
 from reloc.eval.report import summarise
-from reloc.pose.features import Features
+from reloc.pose.features import Features, nearest_by_dot
 from reloc.pose.novel_pnp import (
     NovelPnPConfig,
     NovelReferences,
     below_horizon,
-    nearest_by_dot,
     sample_reference_poses,
 )
 from reloc.pose.pnp import PnPConfig
@@ -138,8 +137,9 @@ def test_saved_references_come_back_for_their_key_only(tmp_path):
     key = {"config": dataclasses.asdict(NovelPnPConfig()), "step": 300}
     refs.save(tmp_path / "v.npz", key)
     back = NovelReferences.load(tmp_path / "v.npz", key)
-    for name in ("images", "depths", "c2w_cv", "K", "descriptors", "owner"):
+    for name in ("images", "depths", "c2w_cv", "K", "descriptors"):
         np.testing.assert_array_equal(getattr(back, name), getattr(refs, name))
+    np.testing.assert_array_equal(back.votes.owner, refs.votes.owner)
     assert back.sampled == 7 and [len(f.keypoints) for f in back.features] == [3, 0, 5]
     np.testing.assert_array_equal(back.features[2].keypoints, feats[2].keypoints)
     assert NovelReferences.load(tmp_path / "v.npz", {**key, "step": 301}) is None

@@ -1,5 +1,6 @@
 """PnP baseline (issue #7): pixel-centre convention of the features, depth lifting, the RANSAC PnP
-core on exact correspondences with outliers, and pose recovery of a keyframe from its neighbours."""
+core on exact correspondences with outliers, pose recovery of a keyframe from its neighbours, and
+the keyframes a query's local features vote for."""
 
 import numpy as np
 import pytest
@@ -7,6 +8,7 @@ from PIL import Image
 
 from reloc.pose.features import CachingMatcher, SiftMatcher, make_matcher
 from reloc.pose.pnp import (
+    KeyframeVotes,
     PnPConfig,
     Reference,
     estimate_pose_pnp,
@@ -164,3 +166,28 @@ def test_caching_matcher_extracts_each_image_once():
     fb = cached.extract(b)
     assert fb is not fa and cached.extract(a) is not fa  # size 1: b evicted a
     assert cached.match(fa, fa).shape[1] == 2
+
+
+def test_keyframe_votes_pick_the_keyframes_that_see_the_querys_ground(small_world):
+    """Truth: the world's covisibility (queries.json). A keyframe given as the query votes for
+    itself; for the same-heading repeat queries, the keyframe their ALIKED descriptors vote for
+    most sees their ground (`covisible_keyframes`) for at least 80 % of them (0.93 measured on this
+    world, 0.89 on a world of seed 7), where a keyframe drawn at random does for 43 %."""
+    from splatmap.mapdata import load_map, load_queries
+
+    matcher = CachingMatcher(make_matcher("aliked-lightglue"))
+    entries = {e.name: e for e in load_map(small_world)}
+    votes = {name: KeyframeVotes(e.path, matcher) for name, e in entries.items()}
+    rgb = lambda path: np.asarray(Image.open(path).convert("RGB"))
+    kf = load_submap(entries["submap_001"].path).keyframes[4]
+    assert votes["submap_001"].best(matcher.extract(rgb(kf.image_path)), 1) == (kf.name,)
+    hits, chance = [], []
+    for q in load_queries(small_world, submaps=list(entries.values())):
+        if q.revisit != "repeat" or not q.relevant_submaps:
+            continue
+        sm = q.relevant_submaps[0]
+        seen = {c.split("/")[1] for c in q.covisible_keyframes if c.startswith(f"{sm}/")}
+        (best,) = votes[sm].best(matcher.extract(rgb(q.image_path)), 1)
+        hits.append(best in seen)
+        chance.append(len(seen) / len(votes[sm].names))
+    assert len(hits) >= 20 and np.mean(hits) >= 0.8 > np.mean(chance) + 0.3, (np.mean(hits), np.mean(chance))

@@ -64,7 +64,12 @@ class EvalConfig:
     top_k: int = 3
     """Candidate submaps per query (from the retrieval file's ranking)."""
     pnp_references: int = 3
-    """PnP: the candidate submap's best-retrieved keyframes matched against the query."""
+    """PnP: keyframes of the candidate submap matched against the query."""
+    pnp_frames: Literal["retrieved", "voted"] = "retrieved"
+    """PnP: which keyframes. retrieved: those retrieval ranked best (the paper's baseline). voted:
+    those the query's local features vote for among all of the submap's keyframes
+    (`reloc.pose.pnp.KeyframeVotes`); opt-in: it places more of the demo's repeats and fewer on a
+    world of another seed (docs/results.md, "Keyframes chosen by local-feature votes")."""
     pnp: PnPConfig = field(default_factory=PnPConfig)
     novel_pnp: NovelPnPConfig = field(default_factory=NovelPnPConfig)
     """novel-pnp: where its reference views are rendered and how many a query is matched with."""

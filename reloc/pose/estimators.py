@@ -1,7 +1,9 @@
 """The registered relocalization methods (`ESTIMATORS`), each a `reloc.pose.estimator.PoseEstimator`
 over a library function: 6DGS in either mode (`reloc.pose.sixdgs`), the PnP baseline against the
-candidate's retrieved keyframes (`reloc.pose.pnp`), and render-and-compare refinement of another
-method's pose (`Refined`, `reloc.pose.refine`). A new method is a module with its estimator and
+candidate's retrieved keyframes (`reloc.pose.pnp`), PnP against views rendered at revisit poses
+(`reloc.pose.novel_pnp`, keyframe-textured: `reloc.pose.textured`), one method's pose where it finds
+one and another's elsewhere (`Fallback`), and render-and-compare refinement of another method's
+pose (`Refined`, `reloc.pose.refine`). A new method is a module with its estimator and
 one line in `ESTIMATORS`.
 """
 
@@ -10,7 +12,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import replace
-from typing import Protocol
+from typing import Literal, Protocol
 
 import torch
 
@@ -18,7 +20,7 @@ from .backbone import make_backbone
 from .estimator import Candidate, PoseEstimator, PoseResult, QueryImage, TrainedSubmap, prepared
 from .features import CachingMatcher, Matcher, make_matcher
 from .novel_pnp import NovelPnPConfig, NovelReferences, build_references, estimate_pose_novel
-from .pnp import PnPConfig, estimate_pose_pnp
+from .pnp import KeyframeVotes, PnPConfig, estimate_pose_pnp
 from .refine import RefineConfig, refine_pose
 from .scene import GaussianScene
 from .sixdgs import Mode, SixDGS, SixDGSConfig, estimate_pose
@@ -34,6 +36,7 @@ class EstimatorSettings(Protocol):
     train_missing: bool
     pnp: PnPConfig
     pnp_references: int
+    pnp_frames: Literal["retrieved", "voted"]
     novel_pnp: NovelPnPConfig
     texture: TextureConfig
     refine: RefineConfig
@@ -109,28 +112,41 @@ class SixDGSEstimator:
 
 
 class PnPEstimator:
-    """The PnP baseline (`reloc.pose.pnp.estimate_pose_pnp`) against the candidate's retrieved
-    keyframes (its best-retrieved one when retrieval ranked none of its frames), their depth
-    rendered from its Gaussians. Confidence: the inlier share of the correspondences."""
+    """The PnP baseline (`reloc.pose.pnp.estimate_pose_pnp`) against `pnp_references` keyframes of
+    the candidate, their depth rendered from its Gaussians: those retrieval ranked best
+    (`pnp_frames="retrieved"`; its best-retrieved one when it ranked none of the candidate's
+    frames) or those the query's local features vote for (`"voted"`, `reloc.pose.pnp.KeyframeVotes`).
+    Confidence: the inlier share of the correspondences. Diagnostics: the solve's, and `frames`."""
 
-    config_fields = frozenset({"pnp", "pnp_references"})
+    config_fields = frozenset({"pnp", "pnp_references", "pnp_frames"})
     prior_method = None
 
     def __init__(self, ctx: EstimatorContext):
         self.ctx = ctx
 
-    def prepare(self, submap: TrainedSubmap) -> Callable:
-        """The submap's keyframe references by frame name (the submap keeps them)."""
-        return submap.reference
+    def prepare(self, submap: TrainedSubmap) -> KeyframeVotes | None:
+        """The submap's keyframes as a voting index, with `pnp_frames="voted"` (None otherwise)."""
+        s = self.ctx.settings
+        if s.pnp_frames != "voted":
+            return None
+        build = lambda: KeyframeVotes(submap.entry.path, self.ctx.matcher())
+        return prepared(submap, ("keyframe-votes", s.pnp.matcher), build)
 
     def estimate(self, query: QueryImage, candidate: Candidate, prior: PoseResult | None = None) -> PoseResult:
-        reference = self.prepare(candidate.submap)
+        s = self.ctx.settings
+        votes = self.prepare(candidate.submap)
         t0 = time.perf_counter()
-        frames = candidate.top_frames[: self.ctx.settings.pnp_references] or (candidate.best_frame,)
-        references = [reference(f) for f in frames]
+        frames = candidate.top_frames[: s.pnp_references] or (candidate.best_frame,)
+        if votes is not None:
+            frames = votes.best(self.ctx.matcher().extract(query.image), s.pnp_references, s.device) or frames
+        references = [candidate.submap.reference(f) for f in frames]
         t1 = time.perf_counter()
-        result = estimate_pose_pnp(query.image, query.K, references, self.ctx.settings.pnp, self.ctx.matcher())
-        return replace(result, timings={"references": _ms(t0, t1), "pnp": _ms(t1, time.perf_counter())})
+        result = estimate_pose_pnp(query.image, query.K, references, s.pnp, self.ctx.matcher())
+        return replace(
+            result,
+            timings={"references": _ms(t0, t1), "pnp": _ms(t1, time.perf_counter())},
+            diagnostics={**result.diagnostics, "frames": list(frames)},
+        )
 
 
 class NovelPnPEstimator:
@@ -197,6 +213,34 @@ class Refined:
         )
 
 
+class Fallback:
+    """Method `first`'s pose where it finds one, else method `then`'s: one method that keeps a
+    cheap, precise method's answers and turns to a costlier one only where the first has none (for
+    `pnp-else-textured`: keyframe PnP, which places same-heading repeats but finds too few matches
+    for crossings and reverse passes, then PnP against keyframe-textured views at revisit poses).
+    No confidence threshold decides between them: the first's own acceptance (RANSAC inliers) does.
+    Diagnostics: the chosen result's, with `chosen` (its method) and, when `then` ran, `first_failure`."""
+
+    def __init__(self, ctx: EstimatorContext, first: str, then: str):
+        self.ctx, self.prior_method = ctx, first
+        self.first, self.then = make_estimator(first, ctx), make_estimator(then, ctx)
+        self.names = (first, then)
+        self.config_fields = self.first.config_fields | self.then.config_fields
+
+    def prepare(self, submap: TrainedSubmap) -> tuple:
+        return self.first.prepare(submap), self.then.prepare(submap)
+
+    def estimate(self, query: QueryImage, candidate: Candidate, prior: PoseResult | None = None) -> PoseResult:
+        """`prior`: `first`'s result for this (query, candidate), used instead of estimating again."""
+        first = prior if prior is not None else self.first.estimate(query, candidate)
+        if first.ok:
+            return replace(first, diagnostics={**first.diagnostics, "chosen": self.names[0]})
+        then = self.then.estimate(query, candidate)
+        timings = {**{f"{self.names[0]}.{k}": v for k, v in first.timings.items()}, **then.timings}
+        diagnostics = {**then.diagnostics, "chosen": self.names[1], "first_failure": first.failure}
+        return replace(then, timings=timings, diagnostics=diagnostics)
+
+
 ESTIMATORS: dict[str, Callable[[EstimatorContext], PoseEstimator]] = {
     "6dgs-improved": lambda ctx: SixDGSEstimator(ctx, "improved"),
     "6dgs-paper": lambda ctx: SixDGSEstimator(ctx, "paper"),
@@ -207,10 +251,14 @@ ESTIMATORS: dict[str, Callable[[EstimatorContext], PoseEstimator]] = {
     "pnp-refined": lambda ctx: Refined(ctx, "pnp"),
     "novel-pnp-refined": lambda ctx: Refined(ctx, "novel-pnp"),
     "novel-pnp-textured-refined": lambda ctx: Refined(ctx, "novel-pnp-textured"),
+    "pnp-else-textured": lambda ctx: Fallback(ctx, "pnp", "novel-pnp-textured"),
+    "pnp-else-textured-refined": lambda ctx: Refined(ctx, "pnp-else-textured"),
 }
 """Method name -> factory of its estimator. `6dgs-<mode>`: 6DGS; `pnp`: the paper's baseline;
-`novel-pnp`: PnP against views rendered at revisit poses; `<method>-refined`: render-and-compare
-from that method's pose. The first three are the paper's comparison."""
+`novel-pnp`: PnP against views rendered at revisit poses (`-textured`: coloured by the keyframes);
+`pnp-else-textured`: `pnp`'s pose where it finds one, else `novel-pnp-textured`'s;
+`<method>-refined`: render-and-compare from that method's pose. The first three are the paper's
+comparison."""
 
 
 def make_estimator(name: str, ctx: EstimatorContext) -> PoseEstimator:

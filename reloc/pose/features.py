@@ -15,12 +15,13 @@ from __future__ import annotations
 
 import hashlib
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
 import cv2
 import numpy as np
+import torch
 
 # OpenCV keypoint (centre of pixel i at i) -> our convention (centre of pixel i at i + 0.5).
 CV_TO_PIXEL_CENTRE = 0.5
@@ -34,6 +35,54 @@ class Features:
     keypoints: np.ndarray
     descriptors: np.ndarray
     image_size: tuple[int, int] = (0, 0)
+
+
+class FeatureVotes:
+    """Local features of several images (`features`, one `Features` per image) as one voting index:
+    every descriptor of a query votes for the image holding its nearest descriptor, and the images
+    with most votes are those the query most likely shares a view with. Cheaper than matching the
+    query against every image, and blind to where retrieval's global descriptor went wrong.
+    `descriptors [D_total, C]` stacked, `owner [D_total]` the image each belongs to."""
+
+    def __init__(self, features: Sequence[Features]):
+        descs = [f.descriptors for f in features]
+        self.images = len(descs)
+        self.descriptors = np.concatenate(descs) if descs else np.zeros((0, 1), np.float32)
+        self.owner = np.repeat(np.arange(len(descs)), [len(d) for d in descs])
+        self._on_device: tuple[str, torch.Tensor] | None = None  # (device, `descriptors` there)
+
+    def vote(self, query: Features, count: int, device: str = "cpu") -> tuple[np.ndarray, np.ndarray]:
+        """`(images [<= count], votes)`: the images holding the nearest descriptor of most query
+        descriptors (unit vectors: nearest = largest dot product), most first (ties: the lower
+        index), none without a vote; found on torch `device` (`nearest_by_dot`)."""
+        if not len(query.descriptors) or not len(self.descriptors):
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        # Keyed by the name asked for: a tensor moved to "cuda" reports "cuda:0", which compares unequal
+        # to torch.device("cuda"), and the whole set (~1 GB for an s3li submap's views) would move per query.
+        if self._on_device is None or self._on_device[0] != device:
+            self._on_device = (device, torch.from_numpy(np.ascontiguousarray(self.descriptors, np.float32)).to(device))
+        nearest = nearest_by_dot(torch.from_numpy(query.descriptors.astype(np.float32)), self._on_device[1])
+        votes = np.bincount(self.owner[nearest], minlength=self.images)
+        images = np.argsort(-votes, kind="stable")[:count]
+        images = images[votes[images] > 0]
+        return images, votes[images]
+
+
+def nearest_by_dot(queries: torch.Tensor, database: torch.Tensor, max_elements: int = 1 << 25) -> np.ndarray:
+    """`[Q]` int64: for each row of `queries [Q, C]`, the row of `database [D, C]` with the largest
+    dot product, computed on `database`'s device in blocks of at most `max_elements` products (an
+    s3li submap's views hold ~10^6 descriptors: the whole `[Q, D]` product would take ~10 GB)."""
+    q = queries.to(database.device, database.dtype)
+    step = max(1, max_elements // max(len(q), 1))
+    best = torch.full((len(q),), -torch.inf, device=database.device, dtype=database.dtype)
+    index = torch.zeros(len(q), dtype=torch.int64, device=database.device)
+    with torch.inference_mode():
+        for start in range(0, len(database), step):
+            value, arg = (q @ database[start : start + step].T).max(dim=1)
+            better = value > best  # strict: ties keep the first, as a dense argmax does
+            best = torch.where(better, value, best)
+            index = torch.where(better, arg + start, index)
+    return index.cpu().numpy()
 
 
 class Matcher(Protocol):

@@ -35,14 +35,13 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 from rich.progress import track
 
 from splatmap.camera import c2w_cv_from_gl
 from splatmap.submap import load_submap, read_lidar
 
 from .estimator import PoseResult, TrainedSubmap
-from .features import Features, Matcher
+from .features import Features, FeatureVotes, Matcher
 from .pnp import PnPConfig, Reference, solve_pooled
 from .textured import TextureConfig, textured
 
@@ -215,28 +214,11 @@ def below_horizon(c2w_cv: np.ndarray, K: np.ndarray, width: int, height: int, up
     return ((rays @ c2w_cv[:3, :3].T) @ up < 0).reshape(height, width)
 
 
-def nearest_by_dot(queries: torch.Tensor, database: torch.Tensor, max_elements: int = 1 << 25) -> np.ndarray:
-    """`[Q]` int64: for each row of `queries [Q, C]`, the row of `database [D, C]` with the largest
-    dot product, computed on `database`'s device in blocks of at most `max_elements` products (an
-    s3li submap's views hold ~10^6 descriptors: the whole `[Q, D]` product would take ~10 GB)."""
-    q = queries.to(database.device, database.dtype)
-    step = max(1, max_elements // max(len(q), 1))
-    best = torch.full((len(q),), -torch.inf, device=database.device, dtype=database.dtype)
-    index = torch.zeros(len(q), dtype=torch.int64, device=database.device)
-    with torch.inference_mode():
-        for start in range(0, len(database), step):
-            value, arg = (q @ database[start : start + step].T).max(dim=1)
-            better = value > best  # strict: ties keep the first, as a dense argmax does
-            best = torch.where(better, value, best)
-            index = torch.where(better, arg + start, index)
-    return index.cpu().numpy()
-
-
 @dataclass
 class NovelReferences:
     """A submap's reference views: `images [V, H, W, 3]` uint8, `depths [V, H, W]` (0 = untrusted),
     `c2w_cv [V, 4, 4]`, shared `K [3, 3]`, their `features`, and every view's descriptors stacked
-    (`descriptors [D_total, C]`, `owner [D_total]`: the view each belongs to). `sampled`: poses
+    (`descriptors [D_total, C]`, in `votes`). `sampled`: poses
     sampled before the coverage check."""
 
     images: np.ndarray
@@ -247,24 +229,15 @@ class NovelReferences:
     sampled: int
 
     def __post_init__(self):
-        descs = [f.descriptors for f in self.features]
-        self.descriptors = np.concatenate(descs) if descs else np.zeros((0, 1), np.float32)
-        self.owner = np.repeat(np.arange(len(descs)), [len(d) for d in descs])
-        self._on_device: torch.Tensor | None = None  # `descriptors` where the votes are counted
+        self.votes = FeatureVotes(self.features)
+
+    @property
+    def descriptors(self) -> np.ndarray:
+        return self.votes.descriptors
 
     def vote(self, query: Features, count: int, device: str = "cpu") -> tuple[np.ndarray, np.ndarray]:
-        """`(views [<= count], votes)`: the views holding the nearest reference descriptor of most
-        query descriptors (descriptors are unit vectors: nearest = largest dot product), found on
-        torch `device` (`nearest_by_dot`)."""
-        if not len(query.descriptors) or not len(self.descriptors):
-            return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        if self._on_device is None or self._on_device.device != torch.device(device):
-            self._on_device = torch.from_numpy(np.ascontiguousarray(self.descriptors, np.float32)).to(device)
-        nearest = nearest_by_dot(torch.from_numpy(query.descriptors.astype(np.float32)), self._on_device)
-        votes = np.bincount(self.owner[nearest], minlength=len(self.features))
-        views = np.argsort(-votes, kind="stable")[:count]
-        views = views[votes[views] > 0]
-        return views, votes[views]
+        """`(views [<= count], votes)`: the views the query's descriptors vote for most (`FeatureVotes`)."""
+        return self.votes.vote(query, count, device)
 
     def save(self, path: Path, key: dict) -> None:
         """Write to `path` atomically (a temporary file renamed into place), uncompressed: an

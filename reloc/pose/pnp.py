@@ -12,15 +12,17 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Literal, NamedTuple
 
 import cv2
 import numpy as np
 
 from splatmap.camera import invert_rigid, rigid
+from splatmap.submap import load_submap
 
 from .estimator import PoseResult
-from .features import Features, Matcher, make_matcher
+from .features import Features, FeatureVotes, Matcher, make_matcher
 
 
 class Reference(NamedTuple):
@@ -260,3 +262,24 @@ def estimate_pose_pnp(
     refs = [Reference(*ref) for ref in references]
     pairs = [(ref, matcher.extract(ref.image)) for ref in refs]
     return solve_pooled(matcher.extract(query_image), pairs, K_query, config, matcher)
+
+
+class KeyframeVotes:
+    """A submap's keyframes as a voting index of their local features (`FeatureVotes`): the
+    keyframes a query shares most local features with, whichever its global descriptor ranked
+    first. Retrieval ranks a submap's keyframes by a descriptor that aliased terrain confuses, so
+    the best-retrieved keyframes of the right submap often do not see the query's ground."""
+
+    def __init__(self, submap_dir: Path, matcher: Matcher):
+        from PIL import Image
+
+        keyframes = load_submap(submap_dir, check_images=False).keyframes
+        self.names = tuple(kf.name for kf in keyframes)
+        self.votes = FeatureVotes(
+            [matcher.extract(np.asarray(Image.open(kf.image_path).convert("RGB"))) for kf in keyframes]
+        )
+
+    def best(self, query: Features, count: int, device: str = "cpu") -> tuple[str, ...]:
+        """The names of the (at most) `count` keyframes the query's descriptors vote for most."""
+        images, _ = self.votes.vote(query, count, device)
+        return tuple(self.names[i] for i in images)
