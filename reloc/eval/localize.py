@@ -69,7 +69,7 @@ class EvalConfig:
     """PnP: which keyframes. retrieved: those retrieval ranked best (the paper's baseline). voted:
     those the query's local features vote for among all of the submap's keyframes
     (`reloc.pose.pnp.KeyframeVotes`); opt-in: it places more of the demo's repeats and fewer on a
-    world of another seed (docs/results.md, "Keyframes chosen by local-feature votes")."""
+    world of another seed (docs/results.md, "Keyframe PnP with textured views where it fails")."""
     pnp: PnPConfig = field(default_factory=PnPConfig)
     novel_pnp: NovelPnPConfig = field(default_factory=NovelPnPConfig)
     """novel-pnp: where its reference views are rendered and how many a query is matched with."""
