@@ -26,9 +26,10 @@
 #                  GPU at once, each with its paper-sized 6DGS module; then reloc-recon (Table I) and
 #                  reloc-eval with oracle retrieval and $EVAL_METHODS. A step cut short (TIME_LIMIT_S)
 #                  stops the training as Ctrl-C does; the step run again resumes it, then evaluates
-#                  (the evaluation resumes too). $TRAIN_ARGS and $EVAL_ARGS add options
+#                  (the evaluation resumes too). $TRAIN_ARGS and $EVAL_ARGS add options; RECON=0
+#                  leaves Table I out (the evaluation's report then has none)
 # Settings: WHEELHOUSE, OUT (default outputs/gpu), SUBMAP (default submap_010), STEPS, SET, MODULES,
-# SIXDGS_ARGS, SUBMAPS, KS, METHOD, METHODS, K, EVAL_METHODS, TRAIN_ARGS, EVAL_ARGS, DEV (default
+# SIXDGS_ARGS, SUBMAPS, KS, METHOD, METHODS, K, EVAL_METHODS, TRAIN_ARGS, EVAL_ARGS, RECON, DEV (default
 # cuda), PY (default python3), WORK (default /tmp/reloc-gpu);
 # COMMIT: the code's commit for environment.txt, where the copy's git history is not the code's own
 # (default: git rev-parse, else the wheelhouse's commit.txt);
@@ -117,12 +118,16 @@ print(*finished_runs(Path(sys.argv[1])).values())' "$WORK/revisits") || exit 1
               # shellcheck disable=SC2086
               # Kept per set of runs, so other METHODS, SUBMAPS or STEPS get their own Table I.
               recon=$WORK/revisits_recon_$(echo "$configs" | sha1sum | cut -c1-12).json
-              [ -f "$recon" ] || step revisits_recon "$PY" -m reloc.cli.recon --checkpoints $configs \
-                --out "$recon" || { shift; continue; }
-              cp "$recon" "$OUT/revisits_recon.json"
+              recon_args=()
+              if [ "${RECON:-1}" = 1 ]; then
+                [ -f "$recon" ] || step revisits_recon "$PY" -m reloc.cli.recon --checkpoints $configs \
+                  --out "$recon" || { shift; continue; }
+                cp "$recon" "$OUT/revisits_recon.json"
+                recon_args=(--recon "$recon")
+              fi
               # shellcheck disable=SC2086
               INT=1 step revisits_eval "$PY" -m reloc.cli.eval --map "$WORK/map" --runs "$WORK/revisits" \
-                --recon "$recon" \
+                "${recon_args[@]}" \
                 --eval.retrieval oracle --eval.methods ${EVAL_METHODS:-6dgs-paper 6dgs-improved pnp pnp-refined novel-pnp novel-pnp-textured novel-pnp-textured-refined} \
                 --eval.device "$DEV" --out "$WORK/revisits_eval" ${EVAL_ARGS:-}
               for f in summary.json report.md pose_errors_per_rank.png results.jsonl view_quality.jsonl; do
