@@ -14,7 +14,8 @@ privates only through this module.
   `k_nearest_sklearn`, `_get_downscale_factor`, `_get_background_color`, `_apply_bilateral_grid`,
   and the strategy statistics a checkpoint leaves out), `offline_lpips`, `PriorCachingDatamanager`
   (`FullImageDatamanager._load_images` and its camera sampler's state) and `ResumingTrainer`
-  (`Trainer._load_checkpoint`, and `train`'s step count on a resumed run).
+  (`Trainer._load_checkpoint`, `train`'s step count on a resumed run, and `save_checkpoint` kept
+  whole through a Ctrl-C).
 
 Not here: `MetricSubmap._generate_dataparser_outputs` (regsplatfacto/data/dataparser.py) implements the
 abstract method that nerfstudio's `DataParser` asks every dataparser to implement, its documented
@@ -28,7 +29,10 @@ import importlib.metadata
 import json
 import os
 import random
+import signal
+import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -409,6 +413,26 @@ def rebind_optimizers(params: torch.nn.ParameterDict, optimizers: Optimizers) ->
                 optimizer.state[param] = state
 
 
+@contextlib.contextmanager
+def sigint_deferred() -> Iterator[None]:
+    """SIGINT (a Ctrl-C, `reloc-train`'s stop, a job's time limit) held back while the block runs,
+    then handled as before it: a process stopped in the block stops after it. Python runs signal
+    handlers in the main thread between bytecodes whichever thread the signal reaches, so swapping
+    the handler (not the thread's signal mask) is what defers it. Outside the main thread, where
+    handlers cannot be set, the block runs as it is."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    received: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: received.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if received and previous is not signal.SIG_IGN:
+            signal.raise_signal(signal.SIGINT)  # to the restored handler (KeyboardInterrupt by default)
+
+
 PROGRESS_FILE = "progress.json"
 """Written by `ResumingTrainer` into the run folder while it trains (docs/data_format.md)."""
 
@@ -422,6 +446,7 @@ class ResumingTrainer(Trainer):
       save (`SplatfactoBase.get_extra_state`), so that the run continues as if never stopped.
     - `max_num_iterations` is the run's total: resumed after step k, it trains the steps left
       (nerfstudio's loop trains `max_num_iterations` more, past the schedule's end).
+    - A Ctrl-C while a checkpoint is written stops the run once the file is whole (`save_checkpoint`).
     - `PROGRESS_FILE` in the run folder, at most once a second and at the end: `{"step": steps done,
       "steps", "ms_per_iter" (since the last write), "ms_per_iter_mean" (over this process's steps),
       "gaussians", "peak_memory_mb" (CUDA; null on a CPU), "pid", "time"}`.
@@ -454,6 +479,13 @@ class ResumingTrainer(Trainer):
         finally:
             self.config.max_num_iterations = total
         self._write_progress(self.step, force=True)
+
+    def save_checkpoint(self, step: int) -> None:
+        """nerfstudio's save, with a Ctrl-C held back until the file is whole (`sigint_deferred`):
+        torch.save interrupted between its records still closes the archive, which then lacks
+        tensors and stops every resume."""
+        with sigint_deferred():
+            super().save_checkpoint(step)
 
     def train_iteration(self, step: int):
         out = super().train_iteration(step)

@@ -11,6 +11,7 @@ finished runs as they were."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -19,15 +20,19 @@ import subprocess
 import sys
 import threading
 import time
+import zipfile
 from pathlib import Path
+from types import SimpleNamespace
 
 import psutil
 import pytest
 import torch
+from nerfstudio.engine.trainer import Trainer
 
+from regsplatfacto.upstream import ResumingTrainer
 from reloc.eval.localize import find_runs
 from reloc.train.map import ScheduleChanges, TrainMapStage, plan, train_map
-from reloc.train.runs import INCOMPLETE_DIR, checkpoint_step, progress, set_aside_incomplete
+from reloc.train.runs import INCOMPLETE_DIR, checkpoint_complete, checkpoint_step, progress, set_aside_incomplete
 
 METHODS = ["regsplatfacto-lidar", "regsplatfacto-chamfer-lidar"]
 """LiDAR-seeded, so that 40 steps leave Gaussians opaque enough for 6DGS rays; neither needs MVS priors."""
@@ -255,3 +260,61 @@ def test_a_checkpoint_cut_short_is_set_aside_and_the_previous_one_resumed(tmp_pa
     assert moved == [tmp_path / INCOMPLETE_DIR / cut.name] and moved[0].is_file()
     assert [p.name for p in models.iterdir()] == ["step-000000499.ckpt"]
     assert torch.load(models / "step-000000499.ckpt", weights_only=True)["step"] == 499
+
+
+@contextlib.contextmanager
+def _ctrl_c_before_record(monkeypatch, record: str):
+    """torch.save receives a real SIGINT (as a terminal's Ctrl-C delivers it, handled by Python's
+    default handler) just before it writes the archive record `record`."""
+    opener = torch.serialization._open_zipfile_writer
+
+    class Signalling:  # torch's zip writer, signalled at `record`
+        def __init__(self, writer):
+            self.writer = writer
+
+        def write_record(self, name, *args):
+            if name == record:
+                signal.raise_signal(signal.SIGINT)
+            return self.writer.write_record(name, *args)
+
+        def __getattr__(self, name):
+            return getattr(self.writer, name)
+
+    @contextlib.contextmanager
+    def signalling_opener(f):
+        with opener(f) as writer:
+            yield Signalling(writer)
+
+    monkeypatch.setattr(torch.serialization, "_open_zipfile_writer", signalling_opener)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def test_a_ctrl_c_while_saving_leaves_a_whole_checkpoint_and_a_cut_one_is_not_resumed(tmp_path, monkeypatch):
+    trainer = object.__new__(ResumingTrainer)  # only what nerfstudio's save_checkpoint reads
+    trainer.checkpoint_dir = tmp_path / "nerfstudio_models"
+    trainer.pipeline = torch.nn.Linear(64, 64)  # two tensors: records data/0 and data/1
+    trainer.optimizers = SimpleNamespace(optimizers={}, schedulers={})
+    trainer.grad_scaler = torch.amp.GradScaler("cpu", enabled=False)
+    trainer.config = SimpleNamespace(save_only_latest_checkpoint=False)
+    Trainer.save_checkpoint(trainer, 499)
+    # nerfstudio's own save, interrupted between the two tensors: torch closes the archive on the way
+    # out, so the file is a zip, but the second tensor is missing and loading it fails
+    with _ctrl_c_before_record(monkeypatch, "data/1"), pytest.raises(KeyboardInterrupt):
+        Trainer.save_checkpoint(trainer, 999)
+    cut = trainer.checkpoint_dir / "step-000000999.ckpt"
+    assert zipfile.is_zipfile(cut) and "data/1" not in str(zipfile.ZipFile(cut).namelist())
+    with pytest.raises(RuntimeError, match="data/1"):
+        torch.load(cut, weights_only=True)
+    assert not checkpoint_complete(cut) and checkpoint_step(tmp_path) == 499
+    assert set_aside_incomplete(tmp_path) == [tmp_path / INCOMPLETE_DIR / cut.name]
+    # the trainer's save finishes the file first, then stops
+    with _ctrl_c_before_record(monkeypatch, "data/1"), pytest.raises(KeyboardInterrupt):
+        trainer.save_checkpoint(1499)
+    whole = trainer.checkpoint_dir / "step-000001499.ckpt"
+    assert checkpoint_complete(whole) and checkpoint_step(tmp_path) == 1499
+    saved = torch.load(whole, weights_only=True)["pipeline"]
+    assert torch.equal(saved["weight"], trainer.pipeline.weight) and torch.equal(saved["bias"], trainer.pipeline.bias)

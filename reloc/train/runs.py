@@ -23,6 +23,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+import torch
+
 from reloc.pose.sixdgs import SixDGSConfig
 from reloc.pose.sixdgs_train import TrainConfig, sixdgs_path
 from reloc.presets import Schedule
@@ -94,11 +96,26 @@ def _checkpoints(run_dir: Path) -> dict[int, Path]:
     return {int(p.stem.split("-")[1]): p for p in (run_dir / "nerfstudio_models").glob("step-*.ckpt")}
 
 
+def checkpoint_complete(path: Path) -> bool:
+    """torch can read every tensor of the checkpoint at `path` (a zip archive, torch.save's). A save
+    cut short leaves either no central directory at the file's end (the process killed while
+    writing) or, when Python interrupted torch.save between two records (a Ctrl-C), a closed
+    archive without the later tensors: torch's writer finishes the archive on the way out. The
+    tensors are memory-mapped, not read; the file is one this package's trainer wrote (it holds
+    numpy random states, which torch's weights-only loader refuses)."""
+    if not zipfile.is_zipfile(path):
+        return False
+    try:
+        torch.load(path, map_location="cpu", mmap=True, weights_only=False)
+    except RuntimeError:  # "failed locating file data/N": a record the pickle names is missing
+        return False
+    return True
+
+
 def checkpoint_step(run_dir: Path) -> int | None:
-    """Step of the latest complete nerfstudio checkpoint in `run_dir`, None without one. A
-    checkpoint is a zip archive (torch.save); one whose write was cut short (the process killed
-    while saving) has no central directory at its end and does not count."""
-    steps = [step for step, path in _checkpoints(run_dir).items() if zipfile.is_zipfile(path)]
+    """Step of the latest complete nerfstudio checkpoint in `run_dir` (`checkpoint_complete`),
+    None without one."""
+    steps = [step for step, path in _checkpoints(run_dir).items() if checkpoint_complete(path)]
     return max(steps) if steps else None
 
 
@@ -108,7 +125,7 @@ def set_aside_incomplete(run_dir: Path) -> list[Path]:
     the highest step it finds); returns where they went."""
     moved = []
     for path in _checkpoints(run_dir).values():
-        if not zipfile.is_zipfile(path):
+        if not checkpoint_complete(path):
             (run_dir / INCOMPLETE_DIR).mkdir(exist_ok=True)
             moved.append(path.rename(run_dir / INCOMPLETE_DIR / path.name))
     return moved
