@@ -96,7 +96,7 @@ def test_registry_resolves_every_method_and_refuses_unknown_ones():
             "pnp-else-textured-refined",
         )
     )
-    assert DEFAULT_METHODS == ("6dgs-improved", "6dgs-paper", "pnp")
+    assert DEFAULT_METHODS == ("6dgs-improved", "6dgs-paper", "pnp", "pnp-else-textured")
     ctx = EstimatorContext(EvalConfig())
     built = {m: make_estimator(m, ctx) for m in METHODS}
     assert [built[m].mode for m in ("6dgs-improved", "6dgs-paper")] == ["improved", "paper"]
@@ -121,7 +121,9 @@ def test_registry_resolves_every_method_and_refuses_unknown_ones():
     )
     assert isinstance(fallback.first, PnPEstimator) and fallback.then.textured
     assert isinstance(built["pnp-else-textured-refined"].base, Fallback)
-    assert all(built[m].prior_method is None and "refine" not in built[m].config_fields for m in DEFAULT_METHODS)
+    # A default's prior method comes before it (its records are reused), and none refines.
+    for i, m in enumerate(DEFAULT_METHODS):
+        assert built[m].prior_method in (None, *DEFAULT_METHODS[:i]) and "refine" not in built[m].config_fields
     with pytest.raises(
         ValueError,
         match=r"unknown pose estimation method 'pnp-fine'; registered: \['6dgs-improved', "

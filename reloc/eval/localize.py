@@ -42,9 +42,12 @@ from splatmap.submap import load_submap
 
 METHODS = tuple(ESTIMATORS)
 """The registered methods (`reloc.pose.estimators.ESTIMATORS`)."""
-DEFAULT_METHODS = METHODS[:3]
-"""The paper's comparison. The refined methods are opt-in: on the CPU demo's maps (160x120, ~20 dB)
-few renders match their query (docs/results.md, "Render-and-compare refinement")."""
+DEFAULT_METHODS = ("6dgs-improved", "6dgs-paper", "pnp", "pnp-else-textured")
+"""The paper's comparison (6DGS in both modes, the PnP baseline), then the best pipeline measured:
+keyframe PnP, else PnP against keyframe-textured views at revisit poses (it reuses `pnp`'s records,
+so it costs only where PnP finds no pose; docs/results.md, "Revisits on GPU-trained maps"). The
+refined methods are opt-in: on the CPU demo's maps (160x120, ~20 dB) few renders match their query
+(docs/results.md, "Render-and-compare refinement")."""
 
 
 @dataclass(frozen=True)
