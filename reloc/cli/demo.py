@@ -8,8 +8,9 @@ process (`ns-train`). A stage whose outputs exist is skipped, so a rerun resumes
 3. `reloc-train` of the photometric baseline and the full method on them (or --methods), the runs
    at once on the CPU's cores (or one after the other on a GPU), each with its 6DGS module;
 4. `recon` (Table I), `index` + `retrieve` (candidate submaps per query);
-5. `eval` (6DGS in both modes and PnP) over the queries relevant to the trained submaps; then the
-   recall table and DIR/eval/report.md.
+5. `eval` (`reloc-eval`'s default methods: 6DGS in both modes, PnP, and PnP else keyframe-textured
+   views) over the queries relevant to the trained submaps; then the recall table and
+   DIR/eval/report.md.
 
 --profile names the training schedule and the 6DGS module (reloc/presets.py): `cpu` (default:
 CPU-sized, 300 steps) or `paper` (the paper's 20,000-step schedule and 6DGS module, for a GPU);
