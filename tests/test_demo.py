@@ -63,6 +63,8 @@ def test_unknown_method_fails_before_any_stage(tmp_path):
     message = r"--methods \['regsplatfacto-fotometric'\]: not ns-train methods; .*regsplatfacto-photo"
     with pytest.raises(StageError, match=message):
         run_demo(DemoCommand(out=out, methods=["regsplatfacto", "regsplatfacto-fotometric"]), console=None)
+    with pytest.raises(StageError, match=r"--pose-methods: unknown pose estimation methods \['pnp-fine'\]"):
+        run_demo(DemoCommand(out=out, pose_methods=("pnp", "pnp-fine")), console=None)
     assert not out.exists()
 
 
@@ -91,6 +93,12 @@ def test_demo_end_to_end(tiny_world, tmp_path, monkeypatch, capsys):
         "10",
         "--panels",
         "1",
+        # The paper's three: the default pnp-else-textured runs end to end in test_reloc_eval_end_to_end,
+        # and its references would double this test's time.
+        "--pose-methods",
+        "6dgs-improved",
+        "6dgs-paper",
+        "pnp",
     ]
     record = run_demo(cli(DemoCommand, "", args), Console())
     assert record["submaps"] == ["submap_001"] and record["steps"] == 40
@@ -113,6 +121,7 @@ def test_demo_end_to_end(tiny_world, tmp_path, monkeypatch, capsys):
     summary = json.loads((out / "eval" / "summary.json").read_text())
     assert summary["queries"] == len(expected) == record["eval_queries"] > 0
     assert set(summary["recall"]) == {"regsplatfacto", "regsplatfacto-lidar"}
+    assert all(list(methods) == ["6dgs-improved", "6dgs-paper", "pnp"] for methods in summary["recall"].values())
     assert [r["method"] for r in summary["table_i"]] == ["regsplatfacto-lidar", "regsplatfacto"]
     assert (out / "eval" / "report.md").is_file()
     # A rerun, through the command: every stage with outputs is skipped; only validation and the

@@ -47,7 +47,7 @@ from reloc.cli import retrieve as retrieve_cli
 from reloc.cli import synth as synth_cli
 from reloc.cli import train as train_cli
 from reloc.cli import validate as validate_cli
-from reloc.eval.localize import EvalConfig
+from reloc.eval.localize import DEFAULT_METHODS, EvalConfig
 from reloc.mvs.planesweep import PlaneSweepConfig
 from reloc.mvs.views import NotEnoughSourceViews
 from reloc.pipeline import (
@@ -67,6 +67,7 @@ from reloc.pipeline import (
     synth,
     validate,
 )
+from reloc.pose.estimators import ESTIMATORS
 from reloc.presets import PROFILES, Profile, ProfileName
 from reloc.retrieval.descriptors import DEFAULT_DESCRIPTOR, DescriptorName
 from reloc.retrieval.index import IndexFormatError
@@ -116,6 +117,8 @@ class DemoCommand:
     """Where training, MVS, descriptors and evaluation run (auto: CUDA when there is a GPU)."""
     top_k: int = 3
     """Candidate submaps per query."""
+    pose_methods: tuple[str, ...] = DEFAULT_METHODS
+    """Pose methods the evaluation runs (`reloc-eval --eval.methods`; default: its defaults)."""
     panels: int = 3
     """Qualitative panels per (method, pose estimator)."""
 
@@ -165,6 +168,7 @@ def eval_config(cmd: DemoCommand, device: str) -> EvalConfig:
     """The evaluation's settings: candidates, device, and the profile's 6DGS modules trained on the way."""
     profile = cmd.settings()
     return EvalConfig(
+        methods=tuple(cmd.pose_methods),
         top_k=cmd.top_k,
         device=device,
         train_missing=True,
@@ -228,6 +232,9 @@ class Stages:
 
 def run_demo(cmd: DemoCommand, console: Console) -> dict:
     check_methods(cmd.methods)
+    unknown = [m for m in cmd.pose_methods if m not in ESTIMATORS]
+    if unknown:  # before any stage, not after the training
+        raise StageError(f"--pose-methods: unknown pose estimation methods {unknown}; registered: {list(ESTIMATORS)}")
     out = cmd.out
     out.mkdir(parents=True, exist_ok=True)
     stages = Stages(console)

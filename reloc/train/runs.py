@@ -109,6 +109,8 @@ def checkpoint_complete(path: Path) -> bool:
         torch.load(path, map_location="cpu", mmap=True, weights_only=False)
     except RuntimeError:  # "failed locating file data/N": a record the pickle names is missing
         return False
+    except FileNotFoundError:  # replaced meanwhile by a later one (nerfstudio keeps the latest)
+        return False
     return True
 
 
