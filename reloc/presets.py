@@ -9,6 +9,7 @@ count (`Schedule.scaled`) and renders to ns-train's options in one place (`ns_tr
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Literal, get_args
 
@@ -80,6 +81,15 @@ class Schedule:
                     changes[name] = max(1, changes[name])
         return dataclasses.replace(self, steps=steps, **changes)
 
+    def downscaled(self, factor: int) -> Schedule:
+        """This schedule training on images downscaled by `factor` (a power of two) for the whole
+        run: splatfacto's `num_downscales`, with no upscale before the last step (1: unchanged)."""
+        if factor == 1:
+            return self
+        if factor < 1 or factor & (factor - 1):
+            raise ValueError(f"a training downscale must be a power of two, got {factor}")
+        return dataclasses.replace(self, num_downscales=factor.bit_length() - 1, resolution_schedule=self.steps + 1)
+
     def ns_train_args(self) -> list[str]:
         """ns-train's trainer, model and optimiser options for this schedule (no evaluation during
         training)."""
@@ -114,6 +124,17 @@ class Profile:
     """The 6DGS module's architecture and sizes."""
     sixdgs_train: TrainConfig = field(default_factory=TrainConfig)
     """Its training (its `steps`: the profile's default)."""
+    max_train_side: int | None = None
+    """Keyframes with a longer side above this many pixels are trained on (and their MVS priors
+    swept) downscaled to at most it (`train_downscale`); the pose methods still match the
+    full-resolution images. None: full resolution."""
+
+    def train_downscale(self, long_side: int) -> int:
+        """The factor keyframes of `long_side` pixels (their longer side) are trained at: the
+        smallest power of two that brings them to at most `max_train_side` (1: as they are)."""
+        if self.max_train_side is None or long_side <= self.max_train_side:
+            return 1
+        return 2 ** math.ceil(math.log2(long_side / self.max_train_side))
 
     def at(self, steps: int | None = None, sixdgs_steps: int | None = None) -> Profile:
         """This profile with `steps` training steps (the schedule scaled) and `sixdgs_steps` 6DGS steps;
@@ -150,6 +171,8 @@ PROFILES: dict[str, Profile] = {
     # own step count (decayed over the 300 steps, the full method's held-out PSNR drops from 20.76
     # to 19.89 dB: docs/results.md), and a smaller 6DGS module: 20 Ellicell cells instead of 50
     # keep the demo's evaluation at ~2.7 min instead of ~5.7 min (docs/results.md compares the two).
+    # Keyframes are trained on at 160 px at most: the demo's 320x240 world trains at the cost of a
+    # 160x120 one, and its pose methods match the keyframes' full resolution.
     "cpu": Profile(
         dataclasses.replace(
             PAPER_SCHEDULE.scaled(300),
@@ -164,6 +187,7 @@ PROFILES: dict[str, Profile] = {
         ),
         SixDGSConfig(width=128, short_side=192, rays=RayConfig(cells=20, max_gaussians=800)),
         TrainConfig(steps=200, batch=4),
+        max_train_side=160,
     ),
     # The methods' own schedule and the module's defaults (both the paper's, GPU-sized).
     "paper": Profile(PAPER_SCHEDULE),

@@ -6,10 +6,8 @@ accepted by ns-train's own parser; the named profiles give the demo's settings."
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
-import numpy as np
 import pytest
 import tyro
 
@@ -78,22 +76,18 @@ def _ns_train_config(args: list[str]):
 
 
 @pytest.mark.parametrize("name", sorted(p.name for p in (CONFIGS / "demo").glob("*.yaml")))
-def test_demo_configs_give_commands_their_stages_accept(name, tmp_path):
+def test_demo_configs_give_commands_their_stages_accept(name, tmp_path, tiny_world):
     cmd = cli(DemoCommand, "", ["--config", str(CONFIGS / "demo" / name)])
     assert cmd != DemoCommand(), f"{name} changes nothing"
     steps = cmd.settings().schedule.steps
-    (tmp_path / "submap").mkdir()
-    (tmp_path / "submap" / "transforms.json").write_text("{}")  # plan() reads map.json only
-    submap = {"name": "submap", "path": "submap", "T_world_submap": np.eye(4).tolist()}
-    (tmp_path / "map.json").write_text(json.dumps({"submaps": [submap]}))
-    jobs = plan(train_stage(cmd, tmp_path, ["submap"], tmp_path / "runs", "cpu"))
+    jobs = plan(train_stage(cmd, tiny_world, ["submap_000"], tmp_path / "runs", "cpu"))
     assert [j.method for j in jobs] == cmd.methods
     for job in jobs:  # the arguments reloc-train's worker gives ns-train
         trainer = _ns_train_config(attempt_spec(job, Placement("cpu", 1))["ns_train"])
         assert trainer.method_name == job.method and trainer.max_num_iterations == steps
         assert (trainer.timestamp, trainer.steps_per_save) == (job.tag, job.steps_per_save)
         model = trainer.pipeline.model
-        assert trainer.pipeline.datamanager.dataparser.data == (tmp_path / "submap").resolve()
+        assert trainer.pipeline.datamanager.dataparser.data == (tiny_world / "submap_000").resolve()
         if cmd.profile == "cpu":
             assert (model.chamfer_start, model.chamfer_end) == (steps // 10, 2 * steps // 5)
         else:  # the paper's ramp, 2k → 8k
@@ -192,6 +186,41 @@ def test_the_cpu_profile_is_the_demos_schedule_at_any_step_count(steps):
     assert schedule.ns_train_args() == [a.format(**values) for a in SCALED]
     assert PROFILES["cpu"].schedule.steps == 300 and PROFILES["cpu"].at().schedule == PROFILES["cpu"].schedule
     _assert_ns_train_reads(schedule)
+
+
+@pytest.mark.parametrize(("long_side", "factor"), [(320, 2), (321, 4), (688, 8), (160, 1), (96, 1)])
+def test_the_cpu_profile_trains_at_160_px_at_most_from_the_first_step_to_the_last(long_side, factor):
+    """Truth: splatfacto's own downscale rule (`SplatfactoModel._get_downscale_factor`) at every
+    step of the run, with the settings ns-train reads from the schedule."""
+    from types import SimpleNamespace
+
+    from nerfstudio.models.splatfacto import SplatfactoModel
+
+    cpu = PROFILES["cpu"]
+    assert cpu.train_downscale(long_side) == factor
+    schedule = cpu.schedule.downscaled(factor)
+    model = _ns_train_config(["regsplatfacto", *schedule.ns_train_args()]).pipeline.model
+    factors = {
+        SplatfactoModel._get_downscale_factor(SimpleNamespace(training=True, step=step, config=model))
+        for step in range(schedule.steps)
+    }
+    assert factors == {factor}
+    assert long_side / factor <= 160 and (factor == 1 or 160 < 2 * long_side / factor)  # the smallest that fits
+    assert (schedule == cpu.schedule) == (factor == 1)
+    assert PROFILES["paper"].train_downscale(688) == 1
+    with pytest.raises(ValueError, match="power of two"):
+        cpu.schedule.downscaled(3)
+
+
+def test_reloc_train_plans_each_submap_at_the_profiles_training_size(tiny_world, monkeypatch):
+    """The tiny world's 96x72 keyframes fit the cpu profile's 160 px, so they train at full
+    resolution; with a 40 px limit, downscaled by 4 (96 / 4 = 24 <= 40 < 48: two stages)."""
+    from reloc.train.map import TrainMapStage
+
+    stage = TrainMapStage(map=tiny_world, methods=["regsplatfacto"], out=Path("runs"), profile="cpu")
+    assert {j.schedule for j in plan(stage)} == {PROFILES["cpu"].schedule}
+    monkeypatch.setitem(PROFILES, "cpu", dataclasses.replace(PROFILES["cpu"], max_train_side=40))
+    assert {j.schedule.num_downscales for j in plan(stage)} == {2}
 
 
 def test_the_paper_profile_is_the_methods_own_schedule_and_6dgs():

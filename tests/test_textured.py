@@ -5,11 +5,12 @@ colours the view; and on a generated world's exact terrain a held-out keyframe i
 neighbours close to its own image."""
 
 import numpy as np
+import pytest
 import torch
 
 from reloc.eval.ideal_map import IDEAL, IdealSubmaps
 from reloc.pose.textured import TextureConfig, TexturedSubmap, keyframe_mesh, texture
-from splatmap.camera import invert_rigid, rigid
+from splatmap.camera import invert_rigid, rigid, yaw_pitch_roll_matrix
 from splatmap.submap import load_submap
 
 W, H, F = 64, 48, 40.0
@@ -185,3 +186,29 @@ def test_dropping_the_unseen_leaves_only_what_the_keyframes_observed(tiny_world)
 def yaw_180() -> np.ndarray:
     """A half turn about the submap frame's vertical (+z)."""
     return np.diag([-1.0, -1.0, 1.0])
+
+
+def test_a_map_rendered_at_half_size_textures_a_view_as_the_full_size_render_does(tiny_world):
+    """On the world's exact terrain: with the map rendered at half the view's size (48x36) and
+    upsampled (`map_downscale=2`), the ground's depth is within 1 % of the full-size render's on
+    80 % of the pixels both see (the median error a third of the nearest pixel's), the keyframes
+    colour the same pixels but for the upsampled edges, and the colours match the full-size
+    texturing to over 30 dB."""
+    ideal = IdealSubmaps(tiny_world).get("submap_000", IDEAL)
+    kf = load_submap(ideal.entry.path, check_images=False).keyframes[3]
+    ref = ideal.reference(kf.name)
+    w, h = ref.image.shape[1], ref.image.shape[0]
+    c2w = ref.c2w_cv @ rigid(yaw_pitch_roll_matrix(0.4, 0.0, 0.0), np.array([0.5, 0.0, -1.0]))  # a novel view
+    full_rgb, full_depth = TexturedSubmap(ideal).render(c2w, ref.K, w, h)
+    half_rgb, half_depth = TexturedSubmap(ideal, TextureConfig(map_downscale=2)).render(c2w, ref.K, w, h)
+    both = (full_depth > 0) & (half_depth > 0)
+    assert both.sum() > 0.5 * h * w
+    error = np.abs(half_depth[both] / full_depth[both] - 1)
+    _, small = ideal.render(c2w, np.diag([0.5, 0.5, 1.0]) @ ref.K, w // 2, h // 2)
+    blocky = np.abs(np.repeat(np.repeat(small, 2, 0), 2, 1)[both] / full_depth[both] - 1)
+    assert (error < 0.01).mean() > 0.8 and np.median(error) < np.median(blocky) / 3, (error, blocky)
+    assert ((full_depth > 0) != (half_depth > 0)).mean() < 0.02
+    diff = (half_rgb[both].astype(np.float64) - full_rgb[both]) / 255
+    assert -10 * np.log10((diff**2).mean()) > 30.0
+    with pytest.raises(ValueError, match="does not divide"):
+        TexturedSubmap(ideal, TextureConfig(map_downscale=5)).render(c2w, ref.K, w, h)

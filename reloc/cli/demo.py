@@ -3,8 +3,9 @@ the README's main job. The stages run in this process (reloc/pipeline.py, the fu
 `reloc-*` commands), each announced with its outputs under DIR; only training runs as a child
 process (`ns-train`). A stage whose outputs exist is skipped, so a rerun resumes.
 
-1. `synth` of the `small` world (or another --preset, or `--world DIR`, an existing map) and `validate`;
-2. `mvs`: plane-sweep priors for the submaps to train;
+1. `synth` of the `small` world (or another --preset, e.g. `demo`: `small` at 320x240 px; or
+   `--world DIR`, an existing map) and `validate`;
+2. `mvs`: plane-sweep priors for the submaps to train (at the profile's training resolution);
 3. `reloc-train` of the photometric baseline and the full method on them (or --methods), the runs
    at once on the CPU's cores (or one after the other on a GPU), each with its 6DGS module;
 4. `recon` (Table I), `index` + `retrieve` (candidate submaps per query);
@@ -68,11 +69,12 @@ from reloc.pipeline import (
     validate,
 )
 from reloc.pose.estimators import ESTIMATORS
+from reloc.pose.textured import TextureConfig
 from reloc.presets import PROFILES, Profile, ProfileName
 from reloc.retrieval.descriptors import DEFAULT_DESCRIPTOR, DescriptorName
 from reloc.retrieval.index import IndexFormatError
 from reloc.retrieval.weights import MissingWeightsError, WeightsFormatError
-from reloc.train.map import TrainMapStage, plan, train_map
+from reloc.train.map import TrainMapStage, image_long_side, plan, train_map
 from reloc.train.runs import done, read_index
 from reloc.world.config import PRESETS
 from splatmap.mapdata import load_map
@@ -164,8 +166,10 @@ def trained_runs(cfg: TrainMapStage) -> list[Path]:
     return [cfg.out / runs[k]["config"] for k in keys]
 
 
-def eval_config(cmd: DemoCommand, device: str) -> EvalConfig:
-    """The evaluation's settings: candidates, device, and the profile's 6DGS modules trained on the way."""
+def eval_config(cmd: DemoCommand, device: str, train_downscale: int = 1) -> EvalConfig:
+    """The evaluation's settings: candidates, device, the profile's 6DGS modules trained on the
+    way, and the textured views' map rendered at the resolution it was trained at
+    (`train_downscale`, `TextureConfig.map_downscale`)."""
     profile = cmd.settings()
     return EvalConfig(
         methods=tuple(cmd.pose_methods),
@@ -174,6 +178,7 @@ def eval_config(cmd: DemoCommand, device: str) -> EvalConfig:
         train_missing=True,
         sixdgs=copy.deepcopy(profile.sixdgs),
         sixdgs_train=copy.deepcopy(profile.sixdgs_train),
+        texture=TextureConfig(map_downscale=train_downscale),
     )
 
 
@@ -254,7 +259,8 @@ def run_demo(cmd: DemoCommand, console: Console) -> dict:
         raise StageError(f"--world {world}: holds no map.json")
     validate_cfg = ValidateStage(world)
     stages.run("validate", lambda: validate_cli.show(validate(validate_cfg), validate_cfg, console))
-    names = [e.name for e in load_map(world)]
+    paths = {e.name: e.path for e in load_map(world)}
+    names = list(paths)
     submaps = cmd.submaps or pick_submaps(world / "queries.json")
     unknown = set(submaps) - set(names)
     if unknown:
@@ -263,9 +269,9 @@ def run_demo(cmd: DemoCommand, console: Console) -> dict:
 
     # The adapted descriptor mines every submap's keyframes by their MVS depth, not only the trained ones'.
     adapt = cmd.descriptor == "effnet_salad"
-    mvs_cfg = MVSStage(
-        world, submaps=None if adapt else submaps, out=out / "mvs.json", planesweep=PlaneSweepConfig(device=device)
-    )
+    # Swept at the resolution the profile trains at (the priors supervise the downscaled renders).
+    sweep = PlaneSweepConfig(device=device, max_side=cmd.settings().max_train_side or 0)
+    mvs_cfg = MVSStage(world, submaps=None if adapt else submaps, out=out / "mvs.json", planesweep=sweep)
     stages.run("mvs", lambda: mvs_cli.show(mvs_cli.run_with_progress(mvs_cfg, console), console), done=mvs_cfg.out)
     runs = out / "runs"
     train_cfg = train_stage(cmd, world, submaps, runs, device)
@@ -302,7 +308,7 @@ def run_demo(cmd: DemoCommand, console: Console) -> dict:
         variants=list(cmd.methods),
         recon=recon_cfg.out,
         panels=cmd.panels,
-        eval=eval_config(cmd, device),
+        eval=eval_config(cmd, device, max(cmd.settings().train_downscale(image_long_side(paths[s])) for s in submaps)),
     )
     stages.run("eval", lambda: eval_cli.show(evaluate(eval_cfg), eval_cfg, console))
     record = {

@@ -67,6 +67,15 @@ class TextureConfig:
     mesh_max_step: float = 0.1
     """keyframes: a triangle whose vertices' depths differ by more than this share of the nearest
     is a depth edge (a boulder before the ground), not a surface, and is left out."""
+    map_downscale: int = 1
+    """render: the map is rendered at 1/this of the view's width and height and its depth (and
+    colour) upsampled to the view (`upsample_depth`); the keyframes' colours are sampled at the
+    view's own resolution. For a map trained at a fraction of its keyframes' resolution (the `cpu`
+    profile's `max_train_side`): the render costs that fraction, and holds no less detail."""
+
+    def __post_init__(self):
+        if self.map_downscale < 1:
+            raise ValueError(f"TextureConfig.map_downscale must be at least 1, got {self.map_downscale}")
 
 
 class TexturedSubmap:
@@ -109,7 +118,7 @@ class TexturedSubmap:
         """`(rgb [height, width, 3] uint8, depth [height, width])` from camera-to-submap `c2w_cv`:
         the wrapped map's depth, the keyframes' colours where they see the surface, the map's
         colour elsewhere."""
-        rgb, depth = self.base.render(c2w_cv, K, width, height)
+        rgb, depth = self.map_render(c2w_cv, K, width, height)
         if self.cfg.geometry == "keyframes":
             depth = self.keyframes_depth(c2w_cv, K, width, height)
         colour, seen = texture(
@@ -126,6 +135,19 @@ class TexturedSubmap:
             out[~seen_np] = 0
             depth = np.where(seen_np, depth, 0.0)
         return out, depth
+
+    def map_render(self, c2w_cv: np.ndarray, K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+        """The wrapped map's `(rgb, depth)` at the view, rendered at 1/`map_downscale` of its size
+        and upsampled (`upsample_depth`; colour: nearest)."""
+        s = self.cfg.map_downscale
+        if s == 1:
+            return self.base.render(c2w_cv, K, width, height)
+        if width % s or height % s:
+            raise ValueError(f"TextureConfig.map_downscale {s} does not divide the view's size {width}x{height}")
+        K_small = np.asarray(K, np.float64).copy()
+        K_small[:2] /= s  # pixel i covers [i, i + 1) at either size: continuous coordinates scale by s
+        rgb, depth = self.base.render(c2w_cv, K_small, width // s, height // s)
+        return np.repeat(np.repeat(np.asarray(rgb), s, 0), s, 1), upsample_depth(np.asarray(depth), s)
 
     def keyframes_depth(self, c2w_cv: np.ndarray, K: np.ndarray, width: int, height: int) -> np.ndarray:
         """`[height, width]` z-depth at camera-to-submap `c2w_cv` from the keyframes' depths
@@ -190,6 +212,21 @@ def keyframe_mesh(
         vertices.append(p.float().numpy())
         offset += h * w
     return np.concatenate(vertices), np.concatenate(triangles).astype(np.uint32)
+
+
+def upsample_depth(depth: np.ndarray, factor: int, max_step: float = 0.05) -> np.ndarray:
+    """`[H * factor, W * factor]` z-depth from `depth [H, W]` (0 = none): bilinear between pixel
+    centres on surfaces, the nearest pixel's where an empty pixel is among the four around a
+    sample or where the bilinear depth departs from it by more than `max_step` of it (a depth edge:
+    a ridge before far terrain is not blended into a surface between them)."""
+    d = torch.as_tensor(np.asarray(depth, np.float64))[None, None]
+    size = (depth.shape[0] * factor, depth.shape[1] * factor)
+    smooth = F.interpolate(d, size=size, mode="bilinear", align_corners=False)
+    nearest = F.interpolate(d, size=size, mode="nearest")
+    # A sample is bilinear only where every pixel it weighs is valid: there the mask interpolates to 1.
+    valid = F.interpolate((d > 0).double(), size=size, mode="bilinear", align_corners=False) > 1 - 1e-9
+    surface = valid & ((smooth - nearest).abs() <= max_step * nearest)
+    return torch.where(surface, smooth, nearest)[0, 0].numpy()
 
 
 def textured(submap: TrainedSubmap, cfg: TextureConfig, device: str = "cpu") -> TexturedSubmap:

@@ -13,7 +13,7 @@ from reloc.presets import PROFILES, ProfileName, Schedule
 from reloc.train.runs import Job, RunIndex, done, progress, read_index
 from reloc.train.schedulers import SCHEDULERS, Board, SchedulerConfig
 from splatmap.mapdata import load_map
-from splatmap.submap import SubmapFormatError
+from splatmap.submap import SubmapFormatError, load_submap
 
 ScheduleChanges = dataclasses.make_dataclass(
     "ScheduleChanges",
@@ -62,6 +62,12 @@ class TrainMapStage(SchedulerConfig):
         return "cuda" if torch.cuda.is_available() else "cpu"
 
 
+def image_long_side(submap_dir: Path) -> int:
+    """The longer side, in pixels, of the largest keyframe of the submap at `submap_dir`."""
+    keyframes = load_submap(submap_dir, check_images=False).keyframes
+    return max(max(k.intrinsics.width, k.intrinsics.height) for k in keyframes)
+
+
 def plan(cfg: TrainMapStage) -> list[Job]:
     """The jobs of `cfg`, submap-major; raises naming map.json or the method when one is unknown."""
     from reloc.pipeline import check_methods
@@ -76,16 +82,22 @@ def plan(cfg: TrainMapStage) -> list[Job]:
         raise ValueError("--checkpoints, --jobs and --jobs-per-gpu must be at least 1, --retries at least 0")
     profile = PROFILES[cfg.profile].at(cfg.steps, cfg.sixdgs_steps)
     changes = {k: v for k, v in dataclasses.asdict(cfg.schedule).items() if v is not None}
-    schedule = dataclasses.replace(profile.schedule, **changes)
-    steps_per_save = max(1, -(-schedule.steps // cfg.checkpoints))
+
+    def schedule(submap: str) -> Schedule:
+        """The profile's schedule at the submap's image size, then the changes asked for."""
+        factor = profile.train_downscale(image_long_side(entries[submap].path))
+        return dataclasses.replace(profile.schedule.downscaled(factor), **changes)
+
+    steps_per_save = max(1, -(-profile.schedule.steps // cfg.checkpoints))
     runs = Path(cfg.out).resolve()
+    schedules = {s: schedule(s) for s in submaps}
     return [
         Job(
             submap=s,
             method=m,
             data=entries[s].path.resolve(),
             runs=runs,
-            schedule=schedule,
+            schedule=schedules[s],
             steps_per_save=steps_per_save,
             seed=cfg.seed,
             sixdgs=profile.sixdgs if cfg.sixdgs else None,

@@ -56,6 +56,15 @@ class WorldConfig:
     seed: int = 0
 
 
+SMALL = WorldConfig(
+    crop=(110.0, -20.0, 520.0, 520.0),
+    grid=0.25,
+    image=ImageConfig(160, 120),
+    path=PathConfig(centre=(370.0, 140.0), radius=(100.0, 100.0), start_deg=67.1, length=80.0),
+    revisits=RevisitConfig(crossings=2, crossing_length=24.0, query_spacing=3.0, repeat_fraction=1.0),
+    submap_length=20.0,
+)
+
 PRESETS: dict[str, tuple[str, WorldConfig]] = {
     "tiny": (
         "CI world: 3 submaps x 8 keyframes, 96x72 px; generates in seconds",
@@ -77,16 +86,12 @@ PRESETS: dict[str, tuple[str, WorldConfig]] = {
             submap_length=12.0,
         ),
     ),
-    "small": (
-        "README-demo world: 4 submaps of 20 m, 160x120 px; a few minutes on a 2-core CPU",
-        WorldConfig(
-            crop=(110.0, -20.0, 520.0, 520.0),
-            grid=0.25,
-            image=ImageConfig(160, 120),
-            path=PathConfig(centre=(370.0, 140.0), radius=(100.0, 100.0), start_deg=67.1, length=80.0),
-            revisits=RevisitConfig(crossings=2, crossing_length=24.0, query_spacing=3.0, repeat_fraction=1.0),
-            submap_length=20.0,
-        ),
+    "small": ("README-demo world: 4 submaps of 20 m, 160x120 px; a few minutes on a 2-core CPU", SMALL),
+    # At 160x120 a map of the mapping pass's keyframes holds too little of the revisits' terrain
+    # to match: docs/results.md, "What the keyframes observed, by image resolution".
+    "demo": (
+        "`small` at 320x240 px (`reloc-demo --preset demo`; the cpu profile trains it at 160x120)",
+        dataclasses.replace(SMALL, image=ImageConfig(320, 240)),
     ),
     "s3li": (
         "S3LI-like: 688x512 px (Etna intrinsics), a 1.5 km loop around the Maunga Whau cone, 37 submaps of 40 m",
