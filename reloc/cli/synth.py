@@ -1,6 +1,7 @@
 """`reloc-synth PRESET --out DIR [options]`: write a synthetic planetary-analog benchmark world.
 
-Presets: tiny (CI, seconds), small (the README demo), s3li (S3LI-like, 688x512, ~1.5 km).
+Presets: tiny (CI, seconds), small (the README demo), demo (small at 320x240: `reloc-demo --preset
+demo`), s3li (S3LI-like, 688x512, ~1.5 km).
 Every field of the world can be overridden, e.g. `--dem jacksboro --sun.elevation-deg 10
 --image.width 320 --image.height 240 --path.length 120 --submap-length 30 --seed 3`.
 """
