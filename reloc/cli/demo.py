@@ -5,7 +5,7 @@ process (`ns-train`). A stage whose outputs exist is skipped, so a rerun resumes
 
 1. `synth` of the `small` world (or another --preset, e.g. `demo`: `small` at 320x240 px; or
    `--world DIR`, an existing map) and `validate`;
-2. `mvs`: plane-sweep priors for the submaps to train (at the profile's training resolution);
+2. `mvs`: plane-sweep priors for the submaps to train (long side at most the profile's `max_train_side`);
 3. `reloc-train` of the photometric baseline and the full method on them (or --methods), the runs
    at once on the CPU's cores (or one after the other on a GPU), each with its 6DGS module;
 4. `recon` (Table I), `index` + `retrieve` (candidate submaps per query);
@@ -269,7 +269,8 @@ def run_demo(cmd: DemoCommand, console: Console) -> dict:
 
     # The adapted descriptor mines every submap's keyframes by their MVS depth, not only the trained ones'.
     adapt = cmd.descriptor == "effnet_salad"
-    # Swept at the resolution the profile trains at (the priors supervise the downscaled renders).
+    # Swept with a long side of at most the profile's `max_train_side` (the priors supervise the
+    # downscaled renders): the training size where one halving fits it (320x240 keyframes, 160 px).
     sweep = PlaneSweepConfig(device=device, max_side=cmd.settings().max_train_side or 0)
     mvs_cfg = MVSStage(world, submaps=None if adapt else submaps, out=out / "mvs.json", planesweep=sweep)
     stages.run("mvs", lambda: mvs_cli.show(mvs_cli.run_with_progress(mvs_cfg, console), console), done=mvs_cfg.out)
