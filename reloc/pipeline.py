@@ -518,7 +518,7 @@ class EvalStage:
     """Queries per (variant, method) in the qualitative panels (0: none)."""
     view_quality: bool = True
     """Render each variant's map at every query's true pose and compare it with the query
-    (`reloc.eval.view_quality`: PSNR, SSIM, LPIPS, coverage per revisit type)."""
+    (`reloc.eval.view_quality`: PSNR, SSIM, LPIPS, coverage, depth error per revisit type)."""
     eval: EvalConfig = field(default_factory=EvalConfig)
 
 

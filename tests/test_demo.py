@@ -270,6 +270,9 @@ def test_reloc_eval_end_to_end(shared_runs, tmp_path):
     for kinds in quality.values():
         assert sum(k["queries"] for k in kinds.values()) == summary["queries"]
         assert all(k["coverage"] is None or 0.0 <= k["coverage"] <= 1.0 for k in kinds.values())
+        # The generated world's queries have true depth: the map's is checked against it.
+        assert all(k["depth_ok"] is None or 0.0 <= k["depth_ok"] <= k["coverage"] for k in kinds.values())
+        assert any(k["depth_rel_err"] is not None for k in kinds.values())
     assert [r["method"] for r in summary["table_i"]] == ["regsplatfacto-photo", "regsplatfacto"]  # the paper's order
     assert summary["table_i"][1]["chamfer"] == pytest.approx(recon_results[str(runs["regsplatfacto"])]["chamfer"])
     for variant in ("regsplatfacto", "regsplatfacto-photo"):

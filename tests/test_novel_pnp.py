@@ -176,3 +176,26 @@ def test_repeat_queries_land_on_the_ideal_map(small_world, tmp_path):
     summary = summarise(records, top_k=1, thresholds=((0.5, 2.0),))
     for method in cfg.methods:
         assert summary["by_revisit"][IDEAL][method]["repeat"]["0.5m_2deg"] >= 0.5, method
+
+
+def test_saved_references_are_rebuilt_for_other_render_settings(tiny_world, tmp_path):
+    """A submap's saved reference views are loaded for the render settings they were rendered
+    with (no render at all) and rebuilt for others: a depth cut at another opacity is another map."""
+    from reloc.pose.features import make_matcher
+    from reloc.pose.novel_pnp import build_references
+
+    submap = IdealSubmaps(tiny_world).get("submap_001", IDEAL)
+    submap.cache_dir = tmp_path
+    renders = []
+    draw = submap.render
+    submap.render = lambda *args: renders.append(1) or draw(*args)
+    cfg = NovelPnPConfig(spacing_m=8.0, lateral_m=(0.0,), headings=2)
+    matcher = make_matcher("aliked-lightglue", max_keypoints=64)
+    first = build_references(submap, matcher, "aliked-lightglue", cfg)
+    assert len(renders) == first.sampled > 0
+    again = build_references(submap, matcher, "aliked-lightglue", cfg)
+    assert len(renders) == first.sampled  # loaded, not rendered
+    np.testing.assert_array_equal(again.depths, first.depths)
+    submap.render_settings = {"min_accumulation": 0.2}
+    build_references(submap, matcher, "aliked-lightglue", cfg)
+    assert len(renders) == 2 * first.sampled and len(list(tmp_path.glob("novel_views_*.npz"))) == 2

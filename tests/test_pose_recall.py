@@ -173,7 +173,26 @@ def test_view_quality_summary_and_masked_metrics():
         row("d", "reverse", None, None, submap=None),
     ]
     s = summarise_view_quality(records)["v"]
-    assert s["repeat"] == pytest.approx(
-        {"queries": 2, "unrendered": 0, "psnr": 21.0, "ssim": 0.5, "lpips": None, "coverage": 0.8}
-    )
+    # Records written before the depth metrics existed have none of them.
+    s_repeat = {"queries": 2, "unrendered": 0, "psnr": 21.0, "ssim": 0.5, "lpips": None, "coverage": 0.8}
+    assert s["repeat"] == pytest.approx({**s_repeat, "depth_rel_err": None, "depth_ok": None})
     assert s["reverse"]["queries"] == 2 and s["reverse"]["unrendered"] == 1 and s["reverse"]["psnr"] == 15.0
+
+
+def test_depth_accuracy_against_the_true_depth():
+    """Closed forms: a map that renders the true depth on half the ground (the other half
+    uncovered) has no error and half the ground right; one 10 % too far everywhere has a 0.1
+    error and none right (the tolerance is 5 %); sky pixels (true depth 0) count in neither."""
+    from reloc.eval.view_quality import DEPTH_TOLERANCE, depth_accuracy
+
+    true = np.full((4, 6), 8.0)
+    true[0] = 0.0  # sky
+    half = true.copy()
+    half[1:, :3] = 0.0  # uncovered
+    assert depth_accuracy(half, true) == pytest.approx({"depth_rel_err": 0.0, "depth_ok": 0.5})
+    far = np.where(true > 0, 1.1 * true, 3.0)  # what the map draws in the sky does not count
+    assert depth_accuracy(far, true) == pytest.approx({"depth_rel_err": 0.1, "depth_ok": 0.0})
+    within = true * (1 + 0.9 * DEPTH_TOLERANCE)
+    assert depth_accuracy(within, true)["depth_ok"] == pytest.approx(1.0)
+    assert depth_accuracy(np.zeros_like(true), true) == {"depth_rel_err": None, "depth_ok": 0.0}
+    assert depth_accuracy(true, np.zeros_like(true)) == {"depth_rel_err": None, "depth_ok": None}

@@ -10,8 +10,9 @@ The ladder that says where a query is lost: `--eval.retrieval oracle` (no --retr
 query against its relevant submaps only (retrieval taken out); `--eval.map ideal` (generated
 worlds; no --runs) draws what the methods match against with the world's own renderer instead of
 Gaussians (the pose method's ceiling); and each variant's map is rendered at every query's true
-pose and compared with the query (PSNR, SSIM, LPIPS, coverage per revisit type: the map's quality
-where the revisits look, with no pose method involved; `--no-view-quality` skips it)."""
+pose and compared with the query (PSNR, SSIM, LPIPS, coverage, depth against the query's true
+depth where it has one, per revisit type: the map's quality where the revisits look, with no pose
+method involved; `--no-view-quality` skips it)."""
 
 from __future__ import annotations
 

@@ -44,6 +44,7 @@ class IdealSubmap:
     def __init__(self, entry: SubmapEntry, world: WorldConfig):
         self.entry, self.run = entry, entry.path / "transforms.json"
         self.prepared: dict[Hashable, Any] = {}
+        self.render_settings: dict = {}  # the terrain's render has none
         self._keyframes = {kf.name: kf for kf in load_submap(entry.path, check_images=False).keyframes}
         centres = [(entry.T_world_submap @ kf.c2w_gl)[:2, 3] for kf in self._keyframes.values()]
         self._render = terrain_renderer(world, np.mean(centres, axis=0), RADIUS_M)

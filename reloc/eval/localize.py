@@ -123,6 +123,7 @@ class TrainedSubmap:
         """The estimators' state for this submap (`reloc.pose.estimator.prepared`)."""
         self.cache_dir: Path | None = run.parent
         """Where estimators save what they build for this run (beside its checkpoints)."""
+        self.render_settings = {"min_accumulation": cfg.min_accumulation}
         self._references: OrderedDict[str, Reference] = OrderedDict()
 
     @torch.no_grad()

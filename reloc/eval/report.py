@@ -20,7 +20,8 @@ summary.json:
                                                                     map verified (confidence above 1, the
                                                                     `PoseResult` convention); None without any
      "ms_per_candidate": {VARIANT: {METHOD: median}},
-     "view_quality": {VARIANT: {REVISIT: {"queries", "unrendered", "psnr", "ssim", "lpips", "coverage"}}},
+     "view_quality": {VARIANT: {REVISIT: {"queries", "unrendered", "psnr", "ssim", "lpips", "coverage",
+                                          "depth_rel_err", "depth_ok"}}},
                                                                     the map rendered at the queries' true poses
                                                                     (`reloc.eval.view_quality`), when computed
      "table_i": [{"method", "label", "submaps", "chamfer", "psnr", "ssim", "lpips", "gaussians"}, ...]
@@ -234,22 +235,39 @@ def write_markdown(summary: dict, path: Path) -> None:
             *(f"| {v} | {m} | {a['any']:.3f} | {a['verified']:.3f} |" for v, m, a in accepted),
         ]
     if summary.get("view_quality"):
+        from reloc.eval.view_quality import DEPTH_TOLERANCE  # it imports this module
+
         lines += [
             "",
             "## Novel-view quality at the queries' poses",
             "",
             "The map rendered at each query's true pose in its most overlapping trained submap, against the",
             "query image: PSNR and SSIM over the query's ground pixels, LPIPS over the image, coverage = the",
-            "share of ground pixels the render covers (means over the queries; no pose estimator involved).",
+            "share of ground pixels the render covers; with the query's true depth, depth error = the median",
+            "relative error of the covered pixels' depth, depth ok = the share of ground pixels covered with a",
+            f"depth within {DEPTH_TOLERANCE:.0%} of the truth (means over the queries; no pose estimator involved).",
             "",
-            *_table_header(["variant", "revisit", "queries", "PSNR ↑", "SSIM ↑", "LPIPS ↓", "coverage ↑"]),
+            *_table_header(
+                [
+                    "variant",
+                    "revisit",
+                    "queries",
+                    "PSNR ↑",
+                    "SSIM ↑",
+                    "LPIPS ↓",
+                    "coverage ↑",
+                    "depth error ↓",
+                    "depth ok ↑",
+                ]
+            ),
         ]
         for variant, kinds in summary["view_quality"].items():
             for kind, row in kinds.items():
                 rendered = row["queries"] - row["unrendered"]
                 lines.append(
                     f"| {variant} | {kind} | {rendered}/{row['queries']} | {fmt(row['psnr'], '.2f')} | "
-                    f"{fmt(row['ssim'], '.3f')} | {fmt(row['lpips'], '.3f')} | {fmt(row['coverage'], '.3f')} |"
+                    f"{fmt(row['ssim'], '.3f')} | {fmt(row['lpips'], '.3f')} | {fmt(row['coverage'], '.3f')} | "
+                    f"{fmt(row.get('depth_rel_err'), '.3f')} | {fmt(row.get('depth_ok'), '.3f')} |"
                 )
     lines += ["", "![pose errors per rank](pose_errors_per_rank.png)", ""]
     if summary.get("table_i"):

@@ -11,7 +11,11 @@ Per (variant, query with a relevant submap), in the first relevant submap (the m
 that the variant has a run of: PSNR and SSIM over the query's ground pixels (its ground-truth depth
 > 0; every pixel when the query has none), LPIPS over the image (None without the cached AlexNet
 weights, `regsplatfacto.lpips`), `coverage`: the share of the ground pixels where the render is
-opaque (its depth is trusted: accumulation above the evaluation's `min_accumulation`). Records
+opaque (its depth is trusted: accumulation above the evaluation's `min_accumulation`). Where the
+query has ground-truth depth (generated worlds), the render's depth is checked too, since depth is
+what the pose methods lift matches with: `depth_rel_err`, the median of |depth - true| / true over
+the covered ground pixels, and `depth_ok`, the share of all ground pixels covered with a depth
+within `DEPTH_TOLERANCE` of the truth (a map can cover the view with wrong geometry). Records
 stream to `OUT/view_quality.jsonl` (a rerun resumes); a query none of whose relevant submaps is
 trained gets a record with `submap` None, counted as `unrendered`.
 
@@ -35,7 +39,9 @@ from reloc.eval.report import UNLABELLED
 from splatmap.camera import c2w_cv_from_gl, invert_rigid
 from splatmap.mapdata import Query
 
-METRICS = ("psnr", "ssim", "lpips", "coverage")
+METRICS = ("psnr", "ssim", "lpips", "coverage", "depth_rel_err", "depth_ok")
+DEPTH_TOLERANCE = 0.05
+"""`depth_ok`: a pixel's depth is right within this share of the true depth (0.5 m at 10 m)."""
 TEXTURED = "+keyframe-texture"
 """Suffix of a variant rendered with its keyframes' colours on its map's depth (`TexturedMaps`)."""
 
@@ -86,6 +92,21 @@ class _LPIPS:
         return None if math.isnan(value) else value
 
 
+def depth_accuracy(depth: np.ndarray, true: np.ndarray) -> dict[str, float | None]:
+    """`{"depth_rel_err", "depth_ok"}` of a rendered z-depth `depth [H, W]` (0 = uncovered) against
+    the true one `true [H, W]` (0 = no ground, sky) over the ground pixels, as the module says;
+    None where there is no ground, or (`depth_rel_err`) no covered ground."""
+    ground = true > 0
+    if not ground.any():
+        return {"depth_rel_err": None, "depth_ok": None}
+    rel = np.abs(depth - true)[ground] / true[ground]
+    covered = depth[ground] > 0
+    return {
+        "depth_rel_err": float(np.median(rel[covered])) if covered.any() else None,
+        "depth_ok": float((covered & (rel <= DEPTH_TOLERANCE)).mean()),
+    }
+
+
 def _record(variant: str, q: Query, submap: str | None) -> dict:
     return {"variant": variant, "query": q.name, "revisit": q.revisit, "submap": submap} | dict.fromkeys(METRICS)
 
@@ -107,13 +128,16 @@ def view_quality(queries: Iterable[Query], submaps, variants: list[str], out: Pa
                 c2w_cv = invert_rigid(sm.entry.T_world_submap) @ c2w_cv_from_gl(q.c2w_gl_world)
                 h, w = image.shape[:2]
                 rgb, depth = sm.render(c2w_cv, q.intrinsics.K(), w, h)
-                ground = np.load(q.gt_depth_path) > 0 if q.gt_depth_path is not None else np.ones((h, w), bool)
+                true = np.load(q.gt_depth_path) if q.gt_depth_path is not None else None
+                ground = true > 0 if true is not None else np.ones((h, w), bool)
                 row.update(
                     psnr=masked_psnr(rgb, image, ground),
                     ssim=masked_ssim(rgb, image, ground),
                     lpips=lpips(rgb, image),
                     coverage=float((depth[ground] > 0).mean()) if ground.any() else None,
                 )
+                if true is not None:
+                    row.update(depth_accuracy(np.asarray(depth), true))
             sink.write(json.dumps(row) + "\n")
             sink.flush()
             bar.advance(task)
@@ -125,8 +149,9 @@ def _read(path: Path) -> list[dict]:
 
 
 def summarise_view_quality(records: list[dict]) -> dict:
-    """`{VARIANT: {REVISIT: {"queries": n, "unrendered": m, "psnr", "ssim", "lpips", "coverage"}}}`:
-    means over the rendered queries (None where none has the metric)."""
+    """`{VARIANT: {REVISIT: {"queries": n, "unrendered": m, METRIC: mean}}}` for each of `METRICS`:
+    means over the rendered queries (None where none has the metric; records written before a
+    metric existed have none)."""
     groups: dict[tuple[str, str], list[dict]] = defaultdict(list)
     for r in records:
         groups[(r["variant"], r["revisit"] or UNLABELLED)].append(r)
@@ -135,7 +160,7 @@ def summarise_view_quality(records: list[dict]) -> dict:
         rendered = [r for r in recs if r["submap"] is not None]
         row = {"queries": len(recs), "unrendered": len(recs) - len(rendered)}
         for m in METRICS:
-            values = [r[m] for r in rendered if r[m] is not None]
+            values = [r[m] for r in rendered if r.get(m) is not None]
             row[m] = float(np.mean(values)) if values else None
         out.setdefault(variant, {})[kind] = row
     return out

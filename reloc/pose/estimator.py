@@ -75,6 +75,9 @@ class TrainedSubmap(Protocol):
     """Estimators' per-submap state (`prepared`), by key."""
     cache_dir: Path | None
     """Where estimators save what they build for this submap (None: kept in memory only)."""
+    render_settings: dict
+    """What `render` depends on besides the checkpoint (the opacity its depth needs), in the key of
+    anything saved from renders: other settings rebuild it."""
 
     def render(self, c2w_cv: np.ndarray, K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
         """`(rgb [height, width, 3] uint8, depth [height, width] z-depth in metres, 0 = untrusted)`

@@ -305,6 +305,7 @@ def build_references(
         "run": str(submap.run),
         "step": submap.step,
         "size": [width, height],
+        "render": submap.render_settings,
     }
     if texture is not None:
         key["texture"] = asdict(texture)

@@ -88,6 +88,7 @@ class TexturedSubmap:
         self.entry, self.run, self.pipeline, self.step = submap.entry, submap.run, submap.pipeline, submap.step
         self.prepared: dict[Hashable, Any] = {}
         self.cache_dir: Path | None = submap.cache_dir
+        self.render_settings = submap.render_settings
         self._keyframes: tuple[torch.Tensor, ...] | None = None
         self._scene = None
 
