@@ -19,7 +19,7 @@ DEMO_ARGS ?=
 # photometric baseline and the full method on two submaps on the CPU, indexes and retrieves, and
 # evaluates the pose methods (reloc/cli/demo.py), with the `cpu` profile (reloc/presets.py;
 # DEMO_ARGS="--profile paper" for the paper's). Reuses what exists under DEMO_OUT. It is the
-# suite's end-to-end benchmark, not a test (~8.5 min idle on 2 cores): `python -m benchmarks.demo`
+# suite's end-to-end benchmark, not a test (~14 min idle on 2 cores): `python -m benchmarks.demo`
 # also compares a run with an earlier one.
 demo: $(STAMP)
 	$(VENV)/bin/reloc-demo --out $(DEMO_OUT) $(DEMO_ARGS)
