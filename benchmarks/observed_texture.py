@@ -33,7 +33,7 @@ from reloc.eval.ideal_map import IDEAL, IdealSubmaps
 from reloc.pose.features import make_matcher
 from reloc.pose.pnp import PnPConfig, Reference, solve_pooled
 from reloc.pose.textured import TextureConfig, TexturedSubmap
-from splatmap.camera import c2w_cv_from_gl
+from splatmap.camera import c2w_cv_from_gl, invert_rigid
 from splatmap.mapdata import load_queries
 
 RENDERS = ("ideal", "observed")
@@ -60,7 +60,7 @@ def evaluate(world: Path, queries_file: Path | None = None, submaps: list[str] |
         sub = ideal.get(name, IDEAL)
         if name not in observed:
             observed[name] = TexturedSubmap(sub, TextureConfig(unseen="drop"))
-        c2w = np.linalg.inv(sub.entry.T_world_submap) @ c2w_cv_from_gl(q.c2w_gl_world)
+        c2w = invert_rigid(sub.entry.T_world_submap) @ c2w_cv_from_gl(q.c2w_gl_world)
         K, (w, h) = q.intrinsics.K(), (q.intrinsics.width, q.intrinsics.height)
         query = matcher.extract(np.asarray(Image.open(q.image_path).convert("RGB")))
         row = {"query": q.name, "revisit": q.revisit, "submap": name}

@@ -31,6 +31,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from reloc.mvs.backend import scale_intrinsics
 from reloc.world.render import pixel_rays
 from splatmap.camera import normals_from_depth, points_from_depth
 from splatmap.submap import load_submap
@@ -145,8 +146,7 @@ class TexturedSubmap:
             return self.base.render(c2w_cv, K, width, height)
         if width % s or height % s:
             raise ValueError(f"TextureConfig.map_downscale {s} does not divide the view's size {width}x{height}")
-        K_small = np.asarray(K, np.float64).copy()
-        K_small[:2] /= s  # pixel i covers [i, i + 1) at either size: continuous coordinates scale by s
+        K_small = scale_intrinsics(K, (width, height), (width // s, height // s))
         rgb, depth = self.base.render(c2w_cv, K_small, width // s, height // s)
         return np.repeat(np.repeat(np.asarray(rgb), s, 0), s, 1), upsample_depth(np.asarray(depth), s)
 
