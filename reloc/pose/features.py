@@ -22,9 +22,13 @@ from typing import Protocol
 import cv2
 import numpy as np
 import torch
+from torch.nn.attention import SDPBackend, sdpa_kernel
 
 # OpenCV keypoint (centre of pixel i at i) -> our convention (centre of pixel i at i + 0.5).
 CV_TO_PIXEL_CENTRE = 0.5
+
+# The attention kernels LightGlue may use: all of PyTorch's but cuDNN's (see `LightGlueMatcher.match`).
+ATTENTION_BACKENDS = [SDPBackend.FLASH_ATTENTION, SDPBackend.EFFICIENT_ATTENTION, SDPBackend.MATH]
 
 
 @dataclass(frozen=True)
@@ -230,7 +234,10 @@ class LightGlueMatcher:
                 "image_size": torch.tensor([f.image_size], dtype=torch.float32, device=self.device),
             }
 
-        with torch.inference_mode():
+        # Not cuDNN's attention: it builds a plan for every new sequence length, and LightGlue's
+        # keypoint counts (and its pruning, layer by layer) change with every pair: 0.4-0.9 s a
+        # pair on an H100 against ~20 ms with these kernels (benchmarks/pnp_matchers.py).
+        with torch.inference_mode(), sdpa_kernel(ATTENTION_BACKENDS):
             out = self.matcher({"image0": side(a), "image1": side(b)})
         return out["matches"][0].cpu().numpy().astype(np.int64).reshape(-1, 2)
 
