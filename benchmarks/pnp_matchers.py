@@ -53,12 +53,13 @@ class TimedMatcher:
         return out
 
 
-def evaluate(world: Path, name: str, device: str = "cpu") -> dict:
+def evaluate(world: Path, name: str, device: str = "cpu", compile: bool = False) -> dict:
     """Accuracy and per-query time of `name`; the time split into feature extraction (the query and
     its two references: `reloc-eval` caches the keyframes' features, so a query pays one), matching
     (two pairs) and the rest (lifting to 3D and RANSAC PnP)."""
     # SIFT needs the octaves of a 2x image on small renders.
-    matcher = TimedMatcher(make_matcher(name, device, **({"upscale": 2.0} if name == "sift" else {})))
+    kwargs = {"upscale": 2.0} if name == "sift" else {"compile": compile}
+    matcher = TimedMatcher(make_matcher(name, device, **kwargs))
     t_err, r_err, inliers, ms = [], [], [], []
     stages: dict[str, list[float]] = {"extract": [], "match": [], "solve": []}
     folders = [world] if (world / "transforms.json").is_file() else [e.path for e in load_map(world)]
@@ -89,10 +90,12 @@ def evaluate(world: Path, name: str, device: str = "cpu") -> dict:
         "recall_0.25m_2deg": float(np.mean((t < 0.25) & (r < 2))),
         "median_inliers": statistics.median(inliers),
         "ms_median": statistics.median(ms),
+        "ms_first": ms[0],
         "ms_extract_per_image": statistics.median(stages["extract"]),
         "ms_match_per_pair": statistics.median(stages["match"]),
         "ms_solve": statistics.median(stages["solve"]),
         "device": "cpu" if name == "sift" else device,
+        "compiled": compile and name != "sift",
     }
 
 
@@ -102,8 +105,11 @@ def main() -> None:
     parser.add_argument("--matchers", nargs="+", default=["sift", "aliked-lightglue"])
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--device", default="cpu", help="where the learned matchers run (SIFT stays on the host)")
+    parser.add_argument(
+        "--compile", action="store_true", help="LightGlue compiled into CUDA graphs (`LightGlueMatcher`'s `compile`)"
+    )
     args = parser.parse_args()
-    rows = [evaluate(args.world, m, args.device) for m in args.matchers]
+    rows = [evaluate(args.world, m, args.device, args.compile) for m in args.matchers]
     table = Table(title=f"PnP from the two neighbouring keyframes, {args.world.name}")
     columns = ("matcher", "n", "ok", "median t (m)", "median R (°)", "R@2m,10°", "R@0.25m,2°", "inliers", "ms")
     for col in (*columns, "extract ms/image", "match ms/pair", "solve ms"):

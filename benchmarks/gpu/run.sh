@@ -16,7 +16,8 @@
 #   sixdgs-demo    benchmarks.sixdgs_pose of $WHEELHOUSE/demo/effnet_lite0.pt on the demo submap it was
 #                  trained on ($WHEELHOUSE/demo/bundle); MODULES="A.pt B.pt" times other modules trained
 #                  on that submap (sixdgs_demo_A.json, ...). Needs no gsplat
-#   pnp            benchmarks.pnp_matchers: ALIKED + LightGlue on the GPU, on $WORK/world
+#   pnp            benchmarks.pnp_matchers: ALIKED + LightGlue on the GPU, on $WORK/world; $PNP_ARGS go to
+#                  it (e.g. "--compile")
 #   throughput     benchmarks.train_throughput: reloc-train with K = $KS (default "1 2 3 4") runs of
 #                  $METHOD (default regsplatfacto) on one GPU at once, $STEPS steps each (the paper's
 #                  schedule scaled), on the submaps $SUBMAPS of $WORK/map (one a run), which holds
@@ -28,7 +29,7 @@
 #                  stops the training as Ctrl-C does; the step run again resumes it, then evaluates
 #                  (the evaluation resumes too). $TRAIN_ARGS and $EVAL_ARGS add options; RECON=0
 #                  leaves Table I out (the evaluation's report then has none)
-# Settings: WHEELHOUSE, OUT (default outputs/gpu), SUBMAP (default submap_010), STEPS, SET, MODULES,
+# Settings: WHEELHOUSE, OUT (default outputs/gpu), SUBMAP (default submap_010), STEPS, SET, PNP_ARGS, MODULES,
 # SIXDGS_ARGS, SUBMAPS, KS, METHOD, METHODS, K, EVAL_METHODS, TRAIN_ARGS, EVAL_ARGS, RECON, DEV (default
 # cuda), PY (default python3), WORK (default /tmp/reloc-gpu);
 # COMMIT: the code's commit for environment.txt, where the copy's git history is not the code's own
@@ -90,8 +91,9 @@ while [ $# -gt 0 ]; do
                    step "$n" "$PY" -m benchmarks.sixdgs_pose --module "$m" --world "$WORK/world_demo" \
                      --submap "$demo" --device "$DEV" --json "$OUT/$n.json"
                  done ;;
-    pnp) step pnp "$PY" -m benchmarks.pnp_matchers --world "$WORK/world" --matchers aliked-lightglue \
-           --device "$DEV" --json "$OUT/pnp_gpu.json" ;;
+    pnp) # shellcheck disable=SC2086  # PNP_ARGS holds several arguments
+         step pnp "$PY" -m benchmarks.pnp_matchers --world "$WORK/world" --matchers aliked-lightglue \
+           --device "$DEV" --json "$OUT/pnp_gpu.json" ${PNP_ARGS:-} ;;
     throughput) [ -n "${SUBMAPS:-}" ] || { echo "throughput needs SUBMAPS (bundles under $WH/bundles)" >&2; exit 2; }
                 # shellcheck disable=SC2086  # the lists hold several words
                 unpack_map "$WH" $SUBMAPS || exit 1
