@@ -4,7 +4,7 @@ the same render coloured by the submap's keyframes with what no keyframe saw lef
 (`reloc.pose.textured`, `unseen="drop"`: the observed ideal map), with no pose method involved.
 
     python -m benchmarks.observed_texture --world WORLD [--queries queries.json] [--submaps submap_000 ...] \
-        [--json out.json]
+        [--neighbours] [--json out.json]
 
 Per query (in its most-overlapping relevant submap among `--submaps`): the matches, the 2D-3D
 correspondences and the RANSAC PnP inliers (`reloc.pose.pnp.solve_pooled`, default `PnPConfig`,
@@ -12,7 +12,8 @@ ALIKED + LightGlue) of the query against each render, the pose's distance from t
 share of the view the keyframes saw. Per revisit type: the share of queries with a pose (at least
 `PnPConfig.min_inliers` inliers), so a ceiling below a target says whether the terrain the
 revisits see was observed at all (the ideal render matches, the observed one does not) or at too
-coarse a scale.
+coarse a scale. `--neighbours` adds a third render: the observed one coloured by the keyframes of
+the submap and of the submaps before and after it in the map (`TexturedSubmap`'s `neighbours`).
 """
 
 from __future__ import annotations
@@ -36,19 +37,20 @@ from reloc.pose.textured import TextureConfig, TexturedSubmap
 from splatmap.camera import c2w_cv_from_gl, invert_rigid
 from splatmap.mapdata import load_queries
 
-RENDERS = ("ideal", "observed")
 
-
-def evaluate(world: Path, queries_file: Path | None = None, submaps: list[str] | None = None) -> dict:
+def evaluate(
+    world: Path, queries_file: Path | None = None, submaps: list[str] | None = None, neighbours: bool = False
+) -> dict:
     """Per-query rows and per-revisit summaries (module docstring) for `world`'s queries (or
     `queries_file`'s) that have a relevant submap among `submaps` (default: all)."""
+    renders = ("ideal", "observed", "neighbours") if neighbours else ("ideal", "observed")
     ideal = IdealSubmaps(world)
     names = set(submaps or ideal.entries)
     unknown = sorted(names - set(ideal.entries))
     if unknown:
         raise ValueError(f"{world}: no submaps {unknown}; it has {sorted(ideal.entries)}")
     matcher, pnp = make_matcher("aliked-lightglue"), PnPConfig()
-    observed: dict[str, TexturedSubmap] = {}
+    observed: dict[str, tuple[TexturedSubmap, ...]] = {}
     queries = [
         q
         for q in load_queries(world, queries_file, list(ideal.entries.values()))
@@ -59,12 +61,15 @@ def evaluate(world: Path, queries_file: Path | None = None, submaps: list[str] |
         name = next(s for s in q.relevant_submaps if s in names)  # most overlapping first
         sub = ideal.get(name, IDEAL)
         if name not in observed:
-            observed[name] = TexturedSubmap(sub, TextureConfig(unseen="drop"))
+            observed[name] = tuple(
+                TexturedSubmap(sub, TextureConfig(unseen="drop"), neighbours=n)
+                for n in ((), sub.neighbours(1))[: len(renders) - 1]
+            )
         c2w = invert_rigid(sub.entry.T_world_submap) @ c2w_cv_from_gl(q.c2w_gl_world)
         K, (w, h) = q.intrinsics.K(), (q.intrinsics.width, q.intrinsics.height)
         query = matcher.extract(np.asarray(Image.open(q.image_path).convert("RGB")))
         row = {"query": q.name, "revisit": q.revisit, "submap": name}
-        for label, renderer in zip(RENDERS, (sub, observed[name]), strict=True):
+        for label, renderer in zip(renders, (sub, *observed[name]), strict=True):
             rgb, depth = renderer.render(c2w, K, w, h)
             result = solve_pooled(query, [(Reference(rgb, K, c2w, depth), matcher.extract(rgb))], K, pnp, matcher)
             d = result.diagnostics
@@ -75,8 +80,8 @@ def evaluate(world: Path, queries_file: Path | None = None, submaps: list[str] |
                 "posed": result.ok,
                 "t_err_m": float(np.linalg.norm(result.c2w_cv[:3, 3] - c2w[:3, 3])) if result.ok else None,
             }
-            if label == "observed":
-                row["observed_share"] = float((depth > 0).mean())
+            if label != "ideal":
+                row[f"{label}_share"] = float((depth > 0).mean())
         rows.append(row)
     by_revisit = defaultdict(list)
     for row in rows:
@@ -84,13 +89,13 @@ def evaluate(world: Path, queries_file: Path | None = None, submaps: list[str] |
     summary = {
         kind: {
             "queries": len(group),
-            "observed_share": statistics.median(r["observed_share"] for r in group),
+            **{f"{label}_share": statistics.median(r[f"{label}_share"] for r in group) for label in renders[1:]},
             **{
                 label: {
                     "posed": float(np.mean([r[label]["posed"] for r in group])),
                     "median_inliers": statistics.median(r[label]["inliers"] for r in group),
                 }
-                for label in RENDERS
+                for label in renders
             },
         }
         for kind, group in sorted(by_revisit.items())
@@ -104,22 +109,28 @@ def main() -> None:
     parser.add_argument("--world", type=Path, required=True)
     parser.add_argument("--queries", type=Path, default=None, help="queries.json (default: WORLD/queries.json)")
     parser.add_argument("--submaps", nargs="+", default=None, help="submaps a query may be matched in (default: all)")
+    parser.add_argument(
+        "--neighbours", action="store_true", help="also colour by the keyframes of the submaps before and after"
+    )
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
-    out = evaluate(args.world, args.queries, args.submaps)
+    out = evaluate(args.world, args.queries, args.submaps, args.neighbours)
+    renders = ("ideal", "observed", "neighbours") if args.neighbours else ("ideal", "observed")
     table = Table(title=f"queries at their true poses, {out['image'].get('width')}x{out['image'].get('height')} px")
-    for col in ("revisit", "queries", "seen share", "ideal: posed", "inliers", "observed: posed", "inliers"):
-        table.add_column(col, justify="right")
+    table.add_column("revisit")
+    table.add_column("queries", justify="right")
+    for label in renders:
+        table.add_column(f"{label}: posed", justify="right")
+        table.add_column("inliers", justify="right")
+        if label != "ideal":
+            table.add_column("seen share", justify="right")
     for kind, s in out["by_revisit"].items():
-        table.add_row(
-            kind,
-            str(s["queries"]),
-            f"{s['observed_share']:.2f}",
-            f"{s['ideal']['posed']:.2f}",
-            f"{s['ideal']['median_inliers']:.0f}",
-            f"{s['observed']['posed']:.2f}",
-            f"{s['observed']['median_inliers']:.0f}",
-        )
+        cells = [kind, str(s["queries"])]
+        for label in renders:
+            cells += [f"{s[label]['posed']:.2f}", f"{s[label]['median_inliers']:.0f}"]
+            if label != "ideal":
+                cells.append(f"{s[f'{label}_share']:.2f}")
+        table.add_row(*cells)
     Console().print(table)
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))

@@ -73,6 +73,13 @@ def load_map(root: Path) -> list[SubmapEntry]:
     return entries
 
 
+def adjacent_submaps(names: list[str], name: str, count: int) -> list[str]:
+    """The `count` submaps before and after `name` in `names` (the map's order, along the mapping
+    pass), nearest first, the one before before the one after."""
+    i = names.index(name)
+    return [names[j] for d in range(1, count + 1) for j in (i - d, i + d) if 0 <= j < len(names)]
+
+
 def load_queries(root: Path, path: Path | None = None, submaps: list[SubmapEntry] | None = None) -> list[Query]:
     """Queries from `path` (default `root/queries.json`); image paths are relative to `root`.
     With `submaps`, every relevant submap must be one of them."""

@@ -199,3 +199,23 @@ def test_saved_references_are_rebuilt_for_other_render_settings(tiny_world, tmp_
     submap.render_settings = {"min_accumulation": 0.2}
     build_references(submap, matcher, "aliked-lightglue", cfg)
     assert len(renders) == 2 * first.sampled and len(list(tmp_path.glob("novel_views_*.npz"))) == 2
+
+
+def test_textured_references_coloured_by_the_neighbours_are_saved_apart(tiny_world, tmp_path):
+    """With `TextureConfig.neighbours` the neighbouring submaps' keyframes colour the views too:
+    they see ground this submap's keyframes did not (more of the views is kept with what no
+    keyframe saw dropped), and the views are saved under their own key."""
+    from reloc.pose.features import make_matcher
+    from reloc.pose.novel_pnp import build_references
+    from reloc.pose.textured import TextureConfig
+
+    submap = IdealSubmaps(tiny_world).get("submap_001", IDEAL)
+    submap.cache_dir = tmp_path
+    assert [n.entry.name for n in submap.neighbours(1)] == ["submap_000", "submap_002"]
+    cfg = NovelPnPConfig(spacing_m=8.0, lateral_m=(0.0,), headings=4, min_coverage=0.0)
+    matcher = make_matcher("aliked-lightglue", max_keypoints=64)
+    alone = build_references(submap, matcher, "aliked-lightglue", cfg, TextureConfig(unseen="drop"))
+    joined = build_references(submap, matcher, "aliked-lightglue", cfg, TextureConfig(unseen="drop", neighbours=1))
+    assert len(list(tmp_path.glob("novel_views_*.npz"))) == 2
+    assert joined.sampled == alone.sampled == len(alone.depths) == len(joined.depths)
+    assert (joined.depths > 0).sum() > 1.05 * (alone.depths > 0).sum()

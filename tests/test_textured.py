@@ -11,6 +11,7 @@ import torch
 from reloc.eval.ideal_map import IDEAL, IdealSubmaps
 from reloc.pose.textured import TextureConfig, TexturedSubmap, keyframe_mesh, texture
 from splatmap.camera import invert_rigid, rigid, yaw_pitch_roll_matrix
+from splatmap.mapdata import adjacent_submaps
 from splatmap.submap import load_submap
 
 W, H, F = 64, 48, 40.0
@@ -212,3 +213,38 @@ def test_a_map_rendered_at_half_size_textures_a_view_as_the_full_size_render_doe
     assert -10 * np.log10((diff**2).mean()) > 30.0
     with pytest.raises(ValueError, match="does not divide"):
         TexturedSubmap(ideal, TextureConfig(map_downscale=5)).render(c2w, ref.K, w, h)
+
+
+def test_neighbours_keyframes_are_posed_through_the_map_and_colour_what_they_saw(tiny_world):
+    """A neighbouring submap's keyframes join in this submap's frame (their camera centres in the
+    world, through each submap's `T_world_submap`, are the world's own), and at one of them, its
+    own pose, the render is coloured as its own image where this submap's keyframes see nothing."""
+    submaps = IdealSubmaps(tiny_world)
+    a, b = submaps.get("submap_000", IDEAL), submaps.get("submap_001", IDEAL)
+    alone = TexturedSubmap(a, TextureConfig(unseen="drop"))
+    joined = TexturedSubmap(a, TextureConfig(unseen="drop"), neighbours=[b])
+    kfs_a, kfs_b = (load_submap(s.entry.path, check_images=False).keyframes for s in (a, b))
+    _, _, w2c, _ = joined.keyframes()
+    assert len(w2c) == len(kfs_a) + len(kfs_b) and len(alone.keyframes()[2]) == len(kfs_a)
+    for j, kf in enumerate(kfs_b):
+        centre_world = a.entry.T_world_submap @ torch.linalg.inv(w2c[len(kfs_a) + j]).numpy()[:, 3]
+        truth = b.entry.T_world_submap @ b.reference(kf.name).c2w_cv[:, 3]
+        np.testing.assert_allclose(centre_world, truth, atol=1e-9)
+    ref = b.reference(kfs_b[-1].name)  # the neighbour's last keyframe, farthest from submap_000
+    c2w = invert_rigid(a.entry.T_world_submap) @ b.entry.T_world_submap @ ref.c2w_cv
+    h, w = ref.image.shape[:2]
+    _, depth_alone = alone.render(c2w, ref.K, w, h)
+    rgb, depth = joined.render(c2w, ref.K, w, h)
+    seen = depth > 0
+    assert seen.sum() > (depth_alone > 0).sum() + 0.2 * h * w
+    gained = seen & ~(depth_alone > 0)
+    error = np.abs(rgb[gained].astype(np.float64) - np.asarray(ref.image)[gained]).mean() / 255
+    assert error < 0.02, error
+
+
+def test_adjacent_submaps_are_the_nearest_in_the_maps_order():
+    names = ["s0", "s1", "s2", "s3", "s4"]
+    assert adjacent_submaps(names, "s2", 1) == ["s1", "s3"]
+    assert adjacent_submaps(names, "s2", 2) == ["s1", "s3", "s0", "s4"]
+    assert adjacent_submaps(names, "s0", 2) == ["s1", "s2"]
+    assert adjacent_submaps(names, "s4", 0) == []

@@ -11,7 +11,7 @@ Frames: submap frame in metres, cameras `c2w_cv` camera-to-submap in OpenCV axes
 
 from __future__ import annotations
 
-from collections.abc import Hashable
+from collections.abc import Callable, Hashable
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +22,7 @@ from reloc.pose.pnp import Reference
 from reloc.world.config import WorldConfig, world_config
 from reloc.world.terrain_view import terrain_renderer
 from splatmap.camera import c2w_cv_from_gl
-from splatmap.mapdata import SubmapEntry, load_map
+from splatmap.mapdata import SubmapEntry, adjacent_submaps, load_map
 from splatmap.submap import load_submap
 
 IDEAL = "ideal"
@@ -41,8 +41,10 @@ class IdealSubmap:
     cache_dir: Path | None = None
     """Nothing is saved: the ideal map renders in milliseconds."""
 
-    def __init__(self, entry: SubmapEntry, world: WorldConfig):
-        self.entry, self.run = entry, entry.path / "transforms.json"
+    def __init__(
+        self, entry: SubmapEntry, world: WorldConfig, neighbours: Callable[[int], list[IdealSubmap]] = lambda n: []
+    ):
+        self.entry, self.run, self.neighbours = entry, entry.path / "transforms.json", neighbours
         self.prepared: dict[Hashable, Any] = {}
         self.render_settings: dict = {}  # the terrain's render has none
         self._keyframes = {kf.name: kf for kf in load_submap(entry.path, check_images=False).keyframes}
@@ -80,5 +82,9 @@ class IdealSubmaps:
         if variant != IDEAL or name not in self.entries:
             return None
         if name not in self._loaded:
-            self._loaded[name] = IdealSubmap(self.entries[name], self.world)
+            self._loaded[name] = IdealSubmap(self.entries[name], self.world, lambda n: self.neighbours(name, n))
         return self._loaded[name]
+
+    def neighbours(self, name: str, count: int) -> list[IdealSubmap]:
+        """The ideal maps of the `count` submaps before and after `name` (`adjacent_submaps`)."""
+        return [self.get(n, IDEAL) for n in adjacent_submaps(list(self.entries), name, count)]

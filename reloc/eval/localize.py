@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 import time
 from collections import OrderedDict
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -37,7 +37,7 @@ from reloc.pose.sixdgs_train import TrainConfig
 from reloc.pose.textured import TextureConfig
 from reloc.train.runs import INDEX, finished_runs
 from splatmap.camera import c2w_cv_from_gl, c2w_gl_from_cv
-from splatmap.mapdata import Query, SubmapEntry, load_map, load_queries
+from splatmap.mapdata import Query, SubmapEntry, adjacent_submaps, load_map, load_queries
 from splatmap.submap import load_submap
 
 METHODS = tuple(ESTIMATORS)
@@ -113,10 +113,16 @@ class TrainedSubmap:
     """One trained (submap, variant): the pipeline and its keyframe cameras, loaded once, and what
     the estimators prepared for it (a `reloc.pose.estimator.TrainedSubmap`)."""
 
-    def __init__(self, run: Path, entry: SubmapEntry, cfg: EvalConfig):
+    def __init__(
+        self,
+        run: Path,
+        entry: SubmapEntry,
+        cfg: EvalConfig,
+        neighbours: Callable[[int], list[TrainedSubmap]] = lambda count: [],
+    ):
         from reloc.checkpoints import load_pipeline
 
-        self.run, self.entry, self.cfg = run, entry, cfg
+        self.run, self.entry, self.cfg, self.neighbours = run, entry, cfg, neighbours
         _, self.pipeline, self.step = load_pipeline(run)
         self.pipeline.to(cfg.device)
         self.prepared: dict = {}
@@ -201,8 +207,15 @@ class TrainedSubmaps:
         if (name, variant) not in self.runs:
             return None
         if (name, variant) not in self._loaded:
-            self._loaded[(name, variant)] = TrainedSubmap(self.runs[(name, variant)], self.entries[name], self.cfg)
+            self._loaded[(name, variant)] = TrainedSubmap(
+                self.runs[(name, variant)], self.entries[name], self.cfg, lambda n: self.neighbours(name, variant, n)
+            )
         return self._loaded[(name, variant)]
+
+    def neighbours(self, name: str, variant: str, count: int) -> list[TrainedSubmap]:
+        """`variant`'s maps of the `count` submaps before and after `name` (`adjacent_submaps`), those trained."""
+        maps = (self.get(n, variant) for n in adjacent_submaps(list(self.entries), name, count))
+        return [m for m in maps if m is not None]
 
 
 def oracle_candidates(q: Query, keyframe_centres: dict[str, dict[str, np.ndarray]]) -> dict:

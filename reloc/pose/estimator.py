@@ -87,6 +87,10 @@ class TrainedSubmap(Protocol):
         """Keyframe `frame` as a read-only `reloc.pose.pnp.Reference`, its depth rendered from the
         Gaussians (the submap keeps the last few: methods share them)."""
 
+    def neighbours(self, count: int) -> list[TrainedSubmap]:
+        """The same variant's maps of the `count` submaps before and after this one in the map
+        (`splatmap.mapdata.adjacent_submaps`, nearest first), those that have one."""
+
 
 @dataclass(frozen=True)
 class Candidate:

@@ -309,6 +309,8 @@ def build_references(
     }
     if texture is not None:
         key["texture"] = asdict(texture)
+        if texture.neighbours:  # their keyframes colour the views, their maps give those keyframes' depth
+            key["neighbours"] = [[str(n.run), n.step, n.render_settings] for n in submap.neighbours(texture.neighbours)]
     path = None
     if submap.cache_dir is not None:
         digest = hashlib.blake2b(json.dumps(key, sort_keys=True).encode(), digest_size=6).hexdigest()

@@ -22,7 +22,7 @@ centres at +0.5 (the `reloc.pose.estimator.TrainedSubmap` interface this wraps a
 
 from __future__ import annotations
 
-from collections.abc import Hashable
+from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -33,7 +33,7 @@ import torch.nn.functional as F
 
 from reloc.mvs.backend import scale_intrinsics
 from reloc.world.render import pixel_rays
-from splatmap.camera import normals_from_depth, points_from_depth
+from splatmap.camera import invert_rigid, normals_from_depth, points_from_depth
 from splatmap.submap import load_submap
 
 from .estimator import TrainedSubmap, prepared
@@ -68,6 +68,10 @@ class TextureConfig:
     mesh_max_step: float = 0.1
     """keyframes: a triangle whose vertices' depths differ by more than this share of the nearest
     is a depth edge (a boulder before the ground), not a surface, and is left out."""
+    neighbours: int = 0
+    """The keyframes of up to this many submaps before and after the submap in the map (the same
+    variant's maps, where trained) colour its renders too (`TexturedSubmap`'s `neighbours`): the
+    ground near a submap's ends was often seen closer from the next one."""
     map_downscale: int = 1
     """render: the map is rendered at 1/this of the view's width and height and its depth (and
     colour) upsampled to the view (`upsample_depth`); the keyframes' colours are sampled at the
@@ -77,15 +81,28 @@ class TextureConfig:
     def __post_init__(self):
         if self.map_downscale < 1:
             raise ValueError(f"TextureConfig.map_downscale must be at least 1, got {self.map_downscale}")
+        if self.neighbours < 0:
+            raise ValueError(f"TextureConfig.neighbours must be at least 0, got {self.neighbours}")
 
 
 class TexturedSubmap:
     """`submap` with its renders coloured by its keyframes (module docstring); everything else
     (`reference`, `entry`, `run`, …) is `submap`'s. Keyframe images and their rendered depths are
-    loaded on first use and kept (`[J, 3, H, W]` and `[J, 1, H, W]` floats on `device`)."""
+    loaded on first use and kept (`[J, 3, H, W]` and `[J, 1, H, W]` floats on `device`).
 
-    def __init__(self, submap: TrainedSubmap, cfg: TextureConfig = TextureConfig(), device: str = "cpu"):
-        self.base, self.cfg, self.device = submap, cfg, device
+    `neighbours`: other submaps of the same map whose keyframes colour the renders too, posed in
+    `submap`'s frame through the map's `T_world_submap` (each keyframe's depth rendered by its own
+    submap's map): the ground near a submap's ends was often seen closer by the next one's."""
+
+    def __init__(
+        self,
+        submap: TrainedSubmap,
+        cfg: TextureConfig = TextureConfig(),
+        device: str = "cpu",
+        neighbours: Sequence[TrainedSubmap] = (),
+    ):
+        self.base, self.cfg, self.device, self.neighbour_maps = submap, cfg, device, tuple(neighbours)
+        self.neighbours = submap.neighbours
         self.entry, self.run, self.pipeline, self.step = submap.entry, submap.run, submap.pipeline, submap.step
         self.prepared: dict[Hashable, Any] = {}
         self.cache_dir: Path | None = submap.cache_dir
@@ -98,15 +115,20 @@ class TexturedSubmap:
 
     def keyframes(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """`(images [J, 3, H, W] in [0, 1], depths [J, 1, H, W], w2c_cv [J, 4, 4], K [J, 3, 3])` of
-        every keyframe of the submap, depth rendered by the wrapped map at its pose."""
+        every keyframe of the submap and of its `neighbours` (camera-to-submap poses in this
+        submap's frame), depth rendered by each keyframe's own map at its pose."""
         if self._keyframes is None:
             dev = self.device
-            names = [kf.name for kf in load_submap(self.entry.path, check_images=False).keyframes]
-            refs = [self.base.reference(n) for n in names]
+            refs, poses = [], []
+            for sub in (self.base, *self.neighbour_maps):
+                T_this_sub = invert_rigid(self.entry.T_world_submap) @ sub.entry.T_world_submap
+                for kf in load_submap(sub.entry.path, check_images=False).keyframes:
+                    refs.append(sub.reference(kf.name))
+                    poses.append(T_this_sub @ refs[-1].c2w_cv)
             # A reference image is uint8 or float in [0, 1] (`reloc.pose.pnp.Reference`).
             scale = lambda image: 1 / 255 if np.asarray(image).dtype == np.uint8 else 1.0
             images = torch.stack([torch.as_tensor(np.asarray(r.image, np.float32) * scale(r.image)) for r in refs])
-            c2w = torch.as_tensor(np.stack([r.c2w_cv for r in refs]), dtype=torch.float64)
+            c2w = torch.as_tensor(np.stack(poses), dtype=torch.float64)
             self._keyframes = (
                 images.permute(0, 3, 1, 2).contiguous().to(dev),
                 torch.as_tensor(np.stack([r.depth for r in refs]), dtype=torch.float32)[:, None].to(dev),
@@ -232,8 +254,9 @@ def upsample_depth(depth: np.ndarray, factor: int, max_step: float = 0.05) -> np
 
 def textured(submap: TrainedSubmap, cfg: TextureConfig, device: str = "cpu") -> TexturedSubmap:
     """`submap` as a `TexturedSubmap` for `cfg` on `device`, one per submap (estimators share its
-    keyframes)."""
-    return prepared(submap, ("textured", cfg, device), lambda: TexturedSubmap(submap, cfg, device))
+    keyframes), coloured also by its `cfg.neighbours` nearest submaps' keyframes (`submap.neighbours`)."""
+    build = lambda: TexturedSubmap(submap, cfg, device, submap.neighbours(cfg.neighbours) if cfg.neighbours else ())
+    return prepared(submap, ("textured", cfg, device), build)
 
 
 def texture(
