@@ -61,10 +61,9 @@ def evaluate(
         name = next(s for s in q.relevant_submaps if s in names)  # most overlapping first
         sub = ideal.get(name, IDEAL)
         if name not in observed:
-            observed[name] = tuple(
-                TexturedSubmap(sub, TextureConfig(unseen="drop"), neighbours=n)
-                for n in ((), sub.neighbours(1))[: len(renders) - 1]
-            )
+            drop = TextureConfig(unseen="drop")
+            with_neighbours = (TexturedSubmap(sub, drop, neighbours=sub.neighbours(1)),) if neighbours else ()
+            observed[name] = (TexturedSubmap(sub, drop), *with_neighbours)
         c2w = invert_rigid(sub.entry.T_world_submap) @ c2w_cv_from_gl(q.c2w_gl_world)
         K, (w, h) = q.intrinsics.K(), (q.intrinsics.width, q.intrinsics.height)
         query = matcher.extract(np.asarray(Image.open(q.image_path).convert("RGB")))
@@ -101,7 +100,14 @@ def evaluate(
         for kind, group in sorted(by_revisit.items())
     }
     size = {"width": queries[0].intrinsics.width, "height": queries[0].intrinsics.height} if queries else {}
-    return {"world": str(world), "image": size, "submaps": sorted(names), "by_revisit": summary, "queries": rows}
+    return {
+        "world": str(world),
+        "image": size,
+        "submaps": sorted(names),
+        "renders": list(renders),
+        "by_revisit": summary,
+        "queries": rows,
+    }
 
 
 def main() -> None:
@@ -115,7 +121,7 @@ def main() -> None:
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
     out = evaluate(args.world, args.queries, args.submaps, args.neighbours)
-    renders = ("ideal", "observed", "neighbours") if args.neighbours else ("ideal", "observed")
+    renders = out["renders"]
     table = Table(title=f"queries at their true poses, {out['image'].get('width')}x{out['image'].get('height')} px")
     table.add_column("revisit")
     table.add_column("queries", justify="right")
